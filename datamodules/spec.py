@@ -1,0 +1,160 @@
+"""The one place for the data contract: camera rig, classes, horizons, BEV grid and batch layout.
+
+Everything that reads or produces samples (generator, reader, models, metrics) imports these
+names instead of repeating them.
+
+Frames and conventions (the same as UniAD/VAD on nuScenes):
+
+* **Ego frame**: x forward, y left, z up (nuScenes ``ego_pose``/``calibrated_sensor``).
+* **Lidar frame** (``LIDAR_TOP``): x right, y forward, z up; the sensor sits above the rear axle
+  with a -90 degree yaw relative to the ego frame, as on the real nuScenes rig. All targets are in
+  this frame, like UniAD's and VAD's.
+* **Camera frame**: x right, y down, z forward (OpenCV pinhole).
+* **Yaw** of a box in the lidar frame: angle of the box's length axis from +x, counter-clockwise.
+* **Planning command** (UniAD's rule, ``trajectory_api.py``): on the last valid future ego point
+  in the lidar frame, ``x >= 2 m`` -> RIGHT (0), ``x <= -2 m`` -> LEFT (1), else FORWARD (2).
+* **BEV grid**: a raster over the lidar frame. Cell ``(row i, column j)`` has its centre at
+  ``x = x_min + (j + 0.5) * res``, ``y = y_min + (i + 0.5) * res``: columns run to the right,
+  rows run forward (row 0 is behind the ego). Flip rows to draw with forward at the top.
+
+Batch layout (keys of a collated batch; ``B`` batch, ``N`` cameras, ``A`` max agents, ``V`` max
+map vectors, ``Hb x Wb`` the BEV grid)::
+
+    img               float32 [B, N, 3, H, W]   pixels in [0, 1], camera order = CAMERA_NAMES
+    lidar2img         float32 [B, N, 4, 4]      lidar frame -> image pixels (homogeneous)
+    cam_intrinsic     float32 [B, N, 3, 3]
+    cam2lidar         float32 [B, N, 4, 4]
+    ego_status        float32 [B, 4]            EGO_STATUS_FIELDS, from the ego-pose history
+    command           int64   [B]               RIGHT / LEFT / FORWARD
+    ego_fut_traj      float32 [B, 6, 2]         future ego (x, y) in the current lidar frame
+    ego_fut_mask      float32 [B, 6]            1 where the future sample exists
+    gt_boxes          float32 [B, A, 9]         x, y, z, w, l, h, yaw, vx, vy (lidar frame)
+    gt_labels         int64   [B, A]            index into DETECTION_CLASSES, -1 = padding
+    gt_instance       int64   [B, A]            dataset-wide instance index, -1 = padding
+    agent_mask        bool    [B, A]            True for real agents
+    agent_fut_traj    float32 [B, A, 12, 2]     future centres (x, y), current lidar frame
+    agent_fut_yaw     float32 [B, A, 12]        future yaw, current lidar frame
+    agent_fut_mask    float32 [B, A, 12]        1 where the agent is annotated at that step
+    map_masks         float32 [B, 3, Hb, Wb]    MAP_CLASSES rasters
+    map_vectors       float32 [B, V, 20, 2]     polylines (x, y), MAP_VECTOR_CLASSES
+    map_vector_labels int64   [B, V]            -1 = padding
+    occ_future        float32 [B, 5, Hb, Wb]    OCC_CLASSES occupancy, current + 4 future frames
+    scene_index       int64   [B]               index of the scene in the dataset
+    frame_index       int64   [B]               index of the sample within its scene
+    timestamp         int64   [B]               microseconds, as nuScenes
+    sample_token      list[str]
+    scene_token       list[str]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+CAMERA_NAMES: tuple[str, ...] = (
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_FRONT_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+)
+LIDAR_NAME = "LIDAR_TOP"
+
+# nuScenes full-size images; the rig's intrinsics scale with the configured image width.
+NUSCENES_IMAGE_SIZE = (1600, 900)  # (width, height)
+
+DETECTION_CLASSES: tuple[str, ...] = (
+    "car",
+    "truck",
+    "bus",
+    "trailer",
+    "construction_vehicle",
+    "pedestrian",
+    "motorcycle",
+    "bicycle",
+    "traffic_cone",
+    "barrier",
+)
+
+# nuScenes category name -> detection class (the devkit's category_to_detection_name).
+CATEGORY_TO_DETECTION: dict[str, str] = {
+    "vehicle.car": "car",
+    "vehicle.truck": "truck",
+    "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus",
+    "vehicle.trailer": "trailer",
+    "vehicle.construction": "construction_vehicle",
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian",
+    "vehicle.motorcycle": "motorcycle",
+    "vehicle.bicycle": "bicycle",
+    "movable_object.trafficcone": "traffic_cone",
+    "movable_object.barrier": "barrier",
+}
+
+# Classes whose boxes fill the occupancy targets (UniAD's occupancy covers vehicles).
+OCC_CLASSES: tuple[str, ...] = (
+    "car",
+    "truck",
+    "bus",
+    "trailer",
+    "construction_vehicle",
+    "motorcycle",
+    "bicycle",
+)
+
+MAP_CLASSES: tuple[str, ...] = ("drivable_area", "lane_divider", "ped_crossing")
+MAP_VECTOR_CLASSES: tuple[str, ...] = ("divider", "ped_crossing", "boundary")
+MAP_VECTOR_POINTS = 20
+
+EGO_STATUS_FIELDS: tuple[str, ...] = ("speed", "accel_long", "accel_lat", "yaw_rate")
+
+COMMAND_RIGHT, COMMAND_LEFT, COMMAND_FORWARD = 0, 1, 2
+COMMAND_NAMES: tuple[str, ...] = ("RIGHT", "LEFT", "FORWARD")
+COMMAND_THRESHOLD_M = 2.0
+
+KEYFRAME_HZ = 2.0
+SAMPLES_PER_SCENE = 40  # 20 s at 2 Hz
+AGENT_FUTURE_STEPS = 12  # 6 s
+PLAN_STEPS = 6  # 3 s
+OCC_FRAMES = 5  # current + 4 future
+
+# nuScenes ego vehicle (Renault Zoe) footprint used for collision checks, metres.
+EGO_WIDTH, EGO_LENGTH = 1.85, 4.084
+
+
+@dataclass(frozen=True)
+class BEVGrid:
+    """A square raster over the lidar frame (see the module docstring for the indexing)."""
+
+    x_min: float = -32.0
+    x_max: float = 32.0
+    y_min: float = -32.0
+    y_max: float = 32.0
+    resolution: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.resolution <= 0:
+            raise ValueError(f"BEVGrid.resolution must be positive, got {self.resolution}")
+        if self.x_max <= self.x_min or self.y_max <= self.y_min:
+            raise ValueError("BEVGrid needs x_min < x_max and y_min < y_max")
+
+    @property
+    def width(self) -> int:
+        return round((self.x_max - self.x_min) / self.resolution)
+
+    @property
+    def height(self) -> int:
+        return round((self.y_max - self.y_min) / self.resolution)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.height, self.width)
+
+
+DEFAULT_BEV_GRID = BEVGrid()
+DEFAULT_IMAGE_SIZE = (128, 72)  # (width, height): nuScenes 1600 x 900 scaled by 0.08
+MAX_AGENTS = 64
+MAX_MAP_VECTORS = 32
