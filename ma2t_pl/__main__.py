@@ -1,0 +1,3 @@
+from ma2t_pl.cli import main
+
+main()

@@ -1,0 +1,96 @@
+"""The ``ma2t`` command: Lightning's fit/validate/test/predict plus the project's own tools.
+
+``ma2t fit|validate|test|predict`` is a :class:`LightningCLI` over :class:`DrivingModule` and
+:class:`NuScenesDataModule`, driven by the YAML files in ``configs/``. ``ma2t data ...`` generates
+and previews synthetic nuScenes dataroots. ``main(args)`` is what the console script and
+``python -m ma2t_pl`` call, and what tests call with an argument list.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from lightning.pytorch.cli import LightningCLI
+
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+
+class MA2TCLI(LightningCLI):
+    """LightningCLI whose checkpoints are always read with ``weights_only=True``."""
+
+    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
+        kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        if "weights_only" in kwargs and kwargs["weights_only"] is None:
+            kwargs["weights_only"] = True
+        return kwargs
+
+
+def lightning_main(args: list[str]) -> MA2TCLI:
+    from datamodules.datamodule import NuScenesDataModule
+    from ma2t_pl.lightning_module import DrivingModule
+
+    return MA2TCLI(
+        DrivingModule,
+        NuScenesDataModule,
+        args=args,
+        save_config_kwargs={"overwrite": True},
+        trainer_defaults={"inference_mode": False},
+    )
+
+
+def data_main(args: list[str]) -> None:
+    parser = argparse.ArgumentParser(prog="ma2t data", description=__doc__)
+    sub = parser.add_subparsers(dest="action", required=True)
+    gen = sub.add_parser("generate", help="write a synthetic nuScenes-format dataroot")
+    gen.add_argument("--out", type=Path, required=True, help="dataroot folder to create")
+    gen.add_argument("--scenes", type=int, default=38, help="number of 20 s scenes")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--image-size", type=int, nargs=2, default=(128, 72), metavar=("W", "H"))
+    gen.add_argument("--version", default="v1.0-trainval")
+    gen.add_argument("--workers", type=int, default=2)
+    prev = sub.add_parser("preview", help="draw one sample's six images and BEV targets to a PNG")
+    prev.add_argument("--dataroot", type=Path, required=True)
+    prev.add_argument("--version", default="v1.0-trainval")
+    prev.add_argument("--index", type=int, default=0, help="sample index in the dataset")
+    prev.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    ns = parser.parse_args(args)
+
+    if ns.action == "generate":
+        from datamodules.generate import generate_dataroot
+
+        if ns.scenes <= 0:
+            parser.error(f"--scenes must be positive, got {ns.scenes}")
+        root = generate_dataroot(
+            ns.out,
+            scenes=ns.scenes,
+            seed=ns.seed,
+            image_size=tuple(ns.image_size),
+            version=ns.version,
+            workers=ns.workers,
+        )
+        print(f"wrote {ns.scenes} scenes to {root}")
+    else:
+        from datamodules.preview import render_preview
+
+        out = render_preview(ns.dataroot, ns.index, ns.out, version=ns.version)
+        print(f"wrote {out}")
+
+
+COMMANDS = {"data": data_main}
+
+
+def main(args: list[str] | None = None) -> Any:
+    args = list(sys.argv[1:] if args is None else args)
+    if args and args[0] in COMMANDS:
+        return COMMANDS[args[0]](args[1:])
+    if not args or args[0] in LIGHTNING_COMMANDS or args[0].startswith("-"):
+        return lightning_main(args)
+    known = ", ".join([*LIGHTNING_COMMANDS, *COMMANDS])
+    raise SystemExit(f"ma2t: unknown command {args[0]!r}; choose one of: {known}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,214 @@
+"""The Lightning wrapper: clean or adversarial training of any :class:`EndToEndModel`.
+
+``training_step`` is the min-max of adversarial training: an inner maximisation over the noise at
+the model's injection points (``ma2t_pl.adversary``, gradients w.r.t. the noise only), then the
+outer loss ``sum_j W_j L_j`` on the adversarial forward, optionally mixed with the clean loss.
+With no adversary it is vanilla training. The per-module weights ``W_j`` live in
+``loss_weights`` and are adapted by the DWAA callback (``callbacks.dwaa``); they are a plain
+attribute, never a buffer, because DDP broadcasts buffers from rank 0 at every forward.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning.pytorch import LightningModule
+from torch import Tensor
+
+from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
+from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path, load_model_weights
+from ma2t_pl.injection import EndToEndModel, NoiseInjector
+from ma2t_pl.metrics import build_metrics
+
+
+class DrivingModule(LightningModule):
+    """Trains and evaluates one end-to-end driving model.
+
+    Args:
+        model: the pure-torch model (UniAD-mini, VAD-mini or a user's own ``EndToEndModel``).
+        adversary: inner-maximisation settings; ``None`` trains on clean inputs only.
+        clean_loss_weight: share of the clean loss in the outer objective,
+            ``(1 - c) * L_adv + c * L_clean`` (FGSM-AT uses 0.5); 0 = adversarial loss only.
+        lr, weight_decay, warmup_steps: AdamW with linear warm-up and cosine decay per step.
+        init_checkpoint: weights to start from (the default MA2T path fine-tunes a vanilla
+            checkpoint); loaded with ``torch.load(weights_only=True)``.
+        freeze: module prefixes (e.g. ``["track"]``) whose parameters are not trained.
+    """
+
+    def __init__(
+        self,
+        model: EndToEndModel,
+        adversary: AdversaryConfig | None = None,
+        clean_loss_weight: float = 0.0,
+        lr: float = 2e-3,
+        weight_decay: float = 1e-2,
+        warmup_steps: int = 50,
+        init_checkpoint: str | None = None,
+        freeze: Sequence[str] = (),
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["model"])
+        if not isinstance(model, EndToEndModel):
+            raise TypeError(
+                f"model must be an ma2t_pl.injection.EndToEndModel, got {type(model).__name__}"
+            )
+        if not 0.0 <= clean_loss_weight <= 1.0:
+            raise ValueError(f"clean_loss_weight must be in [0, 1], got {clean_loss_weight}")
+        if lr <= 0:
+            raise ValueError(f"lr must be positive, got {lr}")
+        self.model = model
+        self.adversary = adversary
+        if adversary is not None:
+            adversary.validate(model)
+        self.clean_loss_weight = clean_loss_weight
+        self.module_names: tuple[str, ...] = tuple(model.module_names)
+        self.loss_weights: dict[str, float] = {name: 1.0 for name in self.module_names}
+        self.skipped_steps = 0
+        if init_checkpoint is not None:
+            load_model_weights(self.model, Path(init_checkpoint))
+        self._freeze(freeze)
+        self.val_metrics = build_metrics(model, prefix="val/")
+        self.test_metrics = build_metrics(model, prefix="test/")
+
+    # ----------------------------------------------------------------------------- training
+    def weighted_loss(self, losses: Mapping[str, Tensor]) -> Tensor:
+        return sum(self.loss_weights[name] * losses[name] for name in self.module_names)
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any] | None:
+        clean_losses: dict[str, Tensor] | None = None
+        if self.adversary is None:
+            losses = self.model(batch).losses
+            total = self.weighted_loss(losses)
+        else:
+            with attack_mode(self.model, self.adversary.bn_mode):
+                attack = pgd_attack(self.model, batch, self.adversary, self.loss_weights)
+            noise = NoiseInjector(
+                points=set(attack.noise), noise=attack.noise, requires_grad=False
+            )
+            losses = self.model(batch, noise=noise).losses
+            total = self.weighted_loss(losses)
+            if self.clean_loss_weight > 0:
+                clean_losses = self.model(batch).losses
+                c = self.clean_loss_weight
+                total = (1 - c) * total + c * self.weighted_loss(clean_losses)
+
+        if not self._all_ranks_finite(total):
+            self.skipped_steps += 1
+            warnings.warn(
+                f"non-finite training loss at global step {self.global_step} "
+                f"(module losses: { {k: float(v) for k, v in losses.items()} }); step skipped "
+                f"({self.skipped_steps} skipped so far)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.log("train/skipped_steps", float(self.skipped_steps))
+            return None
+
+        bsz = batch["img"].shape[0]
+        self.log("train/loss", total, prog_bar=True, batch_size=bsz)
+        self.log_dict(
+            {f"train/loss_{k}": v.detach() for k, v in losses.items()}, batch_size=bsz
+        )
+        if clean_losses is not None:
+            self.log_dict(
+                {f"train/clean_loss_{k}": v.detach() for k, v in clean_losses.items()},
+                batch_size=bsz,
+            )
+        return {"loss": total, "module_losses": {k: v.detach() for k, v in losses.items()}}
+
+    def _all_ranks_finite(self, loss: Tensor) -> bool:
+        bad = torch.tensor(0.0 if torch.isfinite(loss) else 1.0, device=loss.device)
+        if self.trainer is not None and self.trainer.world_size > 1:
+            bad = self.trainer.strategy.reduce(bad, reduce_op="sum")
+        return bool(bad.item() == 0)
+
+    # ---------------------------------------------------------------------------- evaluation
+    def _eval_step(self, batch: dict[str, Any], stage: str) -> None:
+        out = self.model(batch)
+        bsz = batch["img"].shape[0]
+        self.log_dict(
+            {f"{stage}/loss_{k}": v for k, v in out.losses.items()},
+            batch_size=bsz,
+            sync_dist=True,
+        )
+        self.log(
+            f"{stage}/loss", self.weighted_loss(out.losses), batch_size=bsz, sync_dist=True
+        )
+        metrics = self.val_metrics if stage == "val" else self.test_metrics
+        metrics.update(out.outputs, batch)
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics(self.val_metrics)
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics(self.test_metrics)
+
+    def _log_metrics(self, metrics: Any) -> None:
+        values = {}
+        for key, value in metrics.compute().items():
+            if isinstance(value, Mapping):
+                values.update({f"{key}_{k}" if not k.startswith(key) else k: v for k, v in value.items()})
+            else:
+                values[key] = value
+        self.log_dict({k: float(v) for k, v in values.items()}, sync_dist=False)
+        metrics.reset()
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
+        return self.model(batch).outputs
+
+    # ----------------------------------------------------------------------------- optimiser
+    def configure_optimizers(self) -> dict[str, Any]:
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(
+            params, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay
+        )
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warmup = min(self.hparams.warmup_steps, total // 4)
+
+        def schedule(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / (warmup + 1)
+            progress = (step - warmup) / max(1, total - warmup)
+            return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
+        }
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint[MODEL_CLASS_KEY] = class_path(self.model)
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        saved = checkpoint.get(MODEL_CLASS_KEY)
+        if saved is not None and saved != class_path(self.model):
+            raise ValueError(
+                f"checkpoint holds a {saved}, but the configured model is a "
+                f"{class_path(self.model)}: choose a checkpoint of the same architecture"
+            )
+
+    def _freeze(self, prefixes: Sequence[str]) -> None:
+        names = [n for n, _ in self.model.named_parameters()]
+        for prefix in prefixes:
+            matched = [n for n in names if n == prefix or n.startswith(prefix + ".")]
+            if not matched:
+                tops = sorted({n.split(".")[0] for n in names})
+                raise ValueError(
+                    f"freeze: no parameters under {prefix!r} in {type(self.model).__name__}; "
+                    f"top-level modules are {tops}"
+                )
+            for name, param in self.model.named_parameters():
+                if name in matched:
+                    param.requires_grad_(False)
