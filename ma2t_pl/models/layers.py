@@ -1,0 +1,229 @@
+"""Query-side building blocks both mini models share: attention blocks, heads, box coding.
+
+Box coding (the detection regression target) is ``[x, y, z, log w, log l, log h, sin yaw,
+cos yaw, vx, vy]``; boxes as the contract gives them are ``[x, y, z, w, l, h, yaw, vx, vy]``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from datamodules.spec import COMMAND_NAMES, BEVGrid
+
+
+def standardise(x: Tensor) -> Tensor:
+    """Zero mean, unit variance over the feature axis (LayerNorm without affine).
+
+    Applied to every interface tensor right before it is injected, so one feature-noise budget
+    (e.g. linf 0.1) means the same relative perturbation at every point.
+    """
+
+    return F.layer_norm(x, x.shape[-1:])
+
+
+def mlp(dim_in: int, dim_hidden: int, dim_out: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(dim_in, dim_hidden), nn.ReLU(inplace=True), nn.Linear(dim_hidden, dim_out)
+    )
+
+
+class CrossAttention(nn.Module):
+    """Pre-norm residual attention of ``x`` to ``context`` followed by a residual FFN."""
+
+    def __init__(self, dim: int, heads: int = 4) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.ffn_norm = nn.LayerNorm(dim)
+        self.ffn = mlp(dim, 2 * dim, dim)
+
+    def forward(self, x: Tensor, context: Tensor) -> Tensor:
+        x = x + self.attn(self.norm(x), context, context, need_weights=False)[0]
+        return x + self.ffn(self.ffn_norm(x))
+
+
+class SelfAttention(nn.Module):
+    """Pre-norm residual self-attention among queries."""
+
+    def __init__(self, dim: int, heads: int = 4) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.norm(x)
+        return x + self.attn(h, h, h, need_weights=False)[0]
+
+
+class QueryDecoder(nn.Module):
+    """Learned queries refined by ``layers`` rounds of self-attention and attention to BEV tokens."""
+
+    def __init__(self, num_queries: int, dim: int, layers: int = 2, heads: int = 4) -> None:
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(num_queries, dim) * 0.1)
+        self.self_attn = nn.ModuleList(SelfAttention(dim, heads) for _ in range(layers))
+        self.cross_attn = nn.ModuleList(CrossAttention(dim, heads) for _ in range(layers))
+
+    def forward(self, bev_tokens: Tensor, extra: Tensor | None = None) -> Tensor:
+        """``[B, Q (+ E), D]``; ``extra [B, E, D]`` queries (e.g. the ego query) ride along."""
+
+        x = self.queries.unsqueeze(0).expand(bev_tokens.shape[0], -1, -1)
+        if extra is not None:
+            x = torch.cat([x, extra], dim=1)
+        for sa, ca in zip(self.self_attn, self.cross_attn, strict=True):
+            x = ca(sa(x), bev_tokens)
+        return x
+
+
+def bev_tokens(bev: Tensor) -> Tensor:
+    """``[B, D, R, C]`` -> ``[B, R*C, D]``."""
+
+    return bev.flatten(2).transpose(1, 2)
+
+
+def grid_to_unit(xy: Tensor, grid: BEVGrid) -> Tensor:
+    """Lidar-frame (x, y) -> [0, 1]^2 over the grid."""
+
+    lo = xy.new_tensor([grid.x_min, grid.y_min])
+    span = xy.new_tensor([grid.x_max - grid.x_min, grid.y_max - grid.y_min])
+    return (xy - lo) / span
+
+
+def unit_to_grid(u: Tensor, grid: BEVGrid) -> Tensor:
+    lo = u.new_tensor([grid.x_min, grid.y_min])
+    span = u.new_tensor([grid.x_max - grid.x_min, grid.y_max - grid.y_min])
+    return lo + u * span
+
+
+def encode_boxes(boxes: Tensor) -> Tensor:
+    """Contract boxes ``[..., 9]`` -> regression code ``[..., 10]`` (see the module docstring)."""
+
+    size = boxes[..., 3:6].clamp(min=1e-2).log()
+    yaw = boxes[..., 6:7]
+    return torch.cat([boxes[..., :3], size, yaw.sin(), yaw.cos(), boxes[..., 7:9]], dim=-1)
+
+
+def decode_boxes(code: Tensor) -> Tensor:
+    """Regression code ``[..., 10]`` -> contract boxes ``[..., 9]``."""
+
+    yaw = torch.atan2(code[..., 6], code[..., 7]).unsqueeze(-1)
+    size = code[..., 3:6].clamp(max=4.0).exp()
+    return torch.cat([code[..., :3], size, yaw, code[..., 8:10]], dim=-1)
+
+
+class DetectionHead(nn.Module):
+    """Class logits (classes + no-object last) and box code per query.
+
+    The box centre is a learned per-query reference point on the grid moved by a predicted offset
+    in logit space, so queries start spread over the BEV instead of piled at the origin.
+    """
+
+    def __init__(self, num_queries: int, dim: int, num_classes: int, grid: BEVGrid) -> None:
+        super().__init__()
+        self.grid = grid
+        self.cls = mlp(dim, dim, num_classes + 1)
+        self.reg = mlp(dim, dim, 10)
+        self.ref = nn.Parameter(torch.logit(torch.rand(num_queries, 2) * 0.9 + 0.05))
+
+    def forward(self, queries: Tensor) -> tuple[Tensor, Tensor]:
+        """``(logits [B, Q, K+1], code [B, Q, 10])`` with the centre in metres."""
+
+        raw = self.reg(queries)
+        xy = unit_to_grid(torch.sigmoid(self.ref + raw[..., :2]), self.grid)
+        return self.cls(queries), torch.cat([xy, raw[..., 2:]], dim=-1)
+
+
+def detection_outputs(logits: Tensor, code: Tensor) -> dict[str, Tensor]:
+    """The contract's ``det_boxes``, ``det_scores`` and ``det_labels`` from the head's outputs."""
+
+    probs = logits.softmax(-1)[..., :-1]
+    scores, labels = probs.max(-1)
+    return {"det_boxes": decode_boxes(code), "det_scores": scores, "det_labels": labels}
+
+
+class DenseHead(nn.Module):
+    """BEV features ``[B, D, r, c]`` -> logits ``[B, K, R, C]`` at the target grid's size."""
+
+    def __init__(self, dim: int, out_channels: int, out_size: tuple[int, int]) -> None:
+        super().__init__()
+        self.out_size = out_size
+        self.reduce = nn.Sequential(nn.Conv2d(dim, dim // 2, 3, padding=1), nn.ReLU(inplace=True))
+        self.out = nn.Conv2d(dim // 2, out_channels, 3, padding=1)
+
+    def forward(self, bev: Tensor) -> Tensor:
+        x = self.reduce(bev)
+        x = F.interpolate(x, size=self.out_size, mode="bilinear", align_corners=False)
+        return self.out(x)
+
+
+class TrajectoryHead(nn.Module):
+    """Mode queries for each agent query: ``modes`` trajectories of ``steps`` (x, y) offsets.
+
+    Offsets are predicted per step and accumulated (cumsum), so the output is the displacement
+    from the agent's current centre; mode scores are logits.
+    """
+
+    def __init__(self, dim: int, modes: int, steps: int) -> None:
+        super().__init__()
+        self.steps = steps
+        self.mode_embed = nn.Parameter(torch.randn(modes, dim) * 0.1)
+        self.mode_mlp = mlp(dim, 2 * dim, dim)
+        self.traj = mlp(dim, dim, steps * 2)
+        self.score = mlp(dim, dim, 1)
+
+    def forward(self, agents: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``agents [B, A, D]`` -> ``(mode queries [B, A, M, D], offsets [B, A, M, T, 2], scores [B, A, M])``."""
+
+        x = agents.unsqueeze(2) + self.mode_embed
+        x = x + self.mode_mlp(x)
+        steps = self.traj(x).unflatten(-1, (self.steps, 2))
+        return x, steps.cumsum(-2), self.score(x).squeeze(-1)
+
+
+class MotionDecoder(nn.Module):
+    """Agent queries -> multi-modal futures, attending to each other and to given contexts.
+
+    Each agent query gets an embedding of its (detached) current centre, one round of
+    agent-agent attention, then one attention block per context (map queries, BEV tokens, ...),
+    and a :class:`TrajectoryHead`. Trajectories are returned as absolute positions.
+    """
+
+    def __init__(self, dim: int, modes: int, steps: int, grid: BEVGrid, num_contexts: int) -> None:
+        super().__init__()
+        self.grid = grid
+        self.pos = mlp(2, dim, dim)
+        self.agent_attn = SelfAttention(dim)
+        self.context_attn = nn.ModuleList(CrossAttention(dim) for _ in range(num_contexts))
+        self.head = TrajectoryHead(dim, modes, steps)
+
+    def forward(
+        self, agents: Tensor, centres: Tensor, contexts: list[Tensor]
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(mode queries [B, A, M, D], trajectories [B, A, M, T, 2], scores [B, A, M])``."""
+
+        if len(contexts) != len(self.context_attn):
+            raise ValueError(
+                f"MotionDecoder expects {len(self.context_attn)} contexts, got {len(contexts)}"
+            )
+        centres = centres.detach()
+        x = self.agent_attn(agents + self.pos(grid_to_unit(centres, self.grid)))
+        for block, context in zip(self.context_attn, contexts, strict=True):
+            x = block(x, context)
+        modes, offsets, scores = self.head(x)
+        return modes, centres[:, :, None, None] + offsets, scores
+
+
+def checked_command(command: Tensor) -> Tensor:
+    """``batch['command']`` after checking it is ``[B]`` integers in RIGHT / LEFT / FORWARD."""
+
+    if command.dim() != 1 or command.dtype != torch.long:
+        raise ValueError(
+            f"batch['command'] must be int64 [B], got {command.dtype} {tuple(command.shape)}"
+        )
+    if command.numel() and (command.min() < 0 or command.max() >= len(COMMAND_NAMES)):
+        raise ValueError(
+            f"batch['command'] must be in 0..{len(COMMAND_NAMES) - 1}, got {command.tolist()}"
+        )
+    return command

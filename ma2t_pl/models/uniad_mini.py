@@ -1,0 +1,222 @@
+"""UniAD-mini: a small, pure-torch UniAD (track -> map -> motion -> occ -> plan) for CPU runs.
+
+The stages and their interfaces follow UniAD (OpenDriveLab/UniAD); sizes are cut down so a
+batch of four 128x72 six-camera samples trains in a fraction of a second on two CPU threads.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from datamodules.spec import (
+    AGENT_FUTURE_STEPS,
+    DEFAULT_BEV_GRID,
+    DETECTION_CLASSES,
+    EGO_STATUS_FIELDS,
+    MAP_CLASSES,
+    OCC_FRAMES,
+    PLAN_STEPS,
+    BEVGrid,
+)
+from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
+from ma2t_pl.models.backbone import ImageBackbone
+from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder
+from ma2t_pl.models.layers import (
+    CrossAttention,
+    DenseHead,
+    DetectionHead,
+    MotionDecoder,
+    QueryDecoder,
+    bev_tokens,
+    checked_command,
+    detection_outputs,
+    mlp,
+    standardise,
+)
+from ma2t_pl.models.losses import (
+    detection_set_loss,
+    dice_bce_loss,
+    has_targets,
+    masked_l2_loss,
+    plan_collision_loss,
+    wta_trajectory_loss,
+)
+from ma2t_pl.models.matching import match_detections
+
+UNIAD_TARGET_KEYS: tuple[str, ...] = (
+    "gt_boxes",
+    "gt_labels",
+    "agent_mask",
+    "agent_fut_traj",
+    "agent_fut_yaw",
+    "agent_fut_mask",
+    "map_masks",
+    "occ_future",
+    "ego_fut_traj",
+    "ego_fut_mask",
+)
+
+
+class UniADMini(EndToEndModel):
+    """Query-based track, BEV map, motion, occupancy and planning on geometric BEV features.
+
+    * Track: ``num_queries`` detection queries plus one ego ("sdc") query decoded against BEV
+      tokens; class logits over DETECTION_CLASSES + no-object, boxes with velocity; Hungarian
+      matched CE + L1. Identities across frames are left to the tracker in the metrics.
+    * Map: a dense BEV segmentation head (dice + BCE over MAP_CLASSES) and ``num_map_queries``
+      lane queries attending to BEV; the lane queries learn through the motion and plan losses.
+    * Motion: agent and ego queries attend to each other, the lane queries and BEV; 6 modes x 12
+      steps (cumulative offsets from the detected centre) with mode scores; winner-takes-all on
+      GT-matched queries and on the ego query against the ego's future.
+    * Occ: BEV cells of each future frame attend to the agents' motion queries (max over modes);
+      dice + BCE against ``occ_future``.
+    * Plan: the ego motion queries with the command embedding (max over modes) plus an ego-status
+      embedding attend to the agents' motion queries and BEV; 6 cumulative waypoints; masked L2
+      plus UniAD's three-margin collision term.
+
+    Every interface tensor is standardised (LayerNorm without affine: zero mean, unit variance per
+    token) right before its injection point, so a feature noise budget such as linf 0.1 is the
+    same relative perturbation at every point. ``motion_plan`` carries all motion queries
+    ``[B, Q + 1, M, D]``: rows ``0..Q-1`` the agents, row ``Q`` the ego query.
+    """
+
+    module_names = ("track", "map", "motion", "occ", "plan")
+    injection_points = (
+        InjectionPoint("img", "camera images [B, N, 3, H, W]", "track", "image", (0.0, 1.0)),
+        InjectionPoint("track_motion", "track queries (agents + ego) into Motion", "motion"),
+        InjectionPoint("map_motion", "lane queries into Motion", "motion"),
+        InjectionPoint("motion_occ", "agent motion queries [B, Q, M, D] into Occ", "occ"),
+        InjectionPoint("motion_plan", "motion queries (agents + ego) into Plan", "plan"),
+    )
+
+    def __init__(
+        self,
+        grid: BEVGrid = DEFAULT_BEV_GRID,
+        dim: int = 64,
+        bev_size: tuple[int, int] = (32, 32),
+        num_queries: int = 48,
+        num_map_queries: int = 16,
+        modes: int = 6,
+        heights: tuple[float, ...] = DEFAULT_HEIGHTS,
+    ) -> None:
+        super().__init__()
+        self.grid = grid
+        self.num_queries = num_queries
+        self.backbone = ImageBackbone(dim)
+        self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
+        # track
+        self.track_decoder = QueryDecoder(num_queries, dim, layers=2)
+        self.sdc_query = nn.Parameter(torch.randn(1, 1, dim) * 0.1)
+        self.det_head = DetectionHead(num_queries, dim, len(DETECTION_CLASSES), grid)
+        # map
+        self.map_seg_head = DenseHead(dim, len(MAP_CLASSES), grid.shape)
+        self.map_decoder = QueryDecoder(num_map_queries, dim, layers=1)
+        # motion: contexts are the lane queries and the BEV tokens
+        self.motion = MotionDecoder(dim, modes, AGENT_FUTURE_STEPS, grid, num_contexts=2)
+        # occ
+        self.occ_agent = mlp(dim, dim, dim)
+        self.occ_time = nn.Parameter(torch.randn(OCC_FRAMES, 1, dim) * 0.1)
+        self.occ_attn = CrossAttention(dim)
+        self.occ_head = DenseHead(dim, 1, grid.shape)
+        # plan
+        self.command_embed = nn.Embedding(3, dim)
+        self.ego_status_embed = mlp(len(EGO_STATUS_FIELDS), dim, dim)
+        self.plan_ego = mlp(2 * dim, dim, dim)
+        self.plan_agent = mlp(dim, dim, dim)
+        self.plan_agent_attn = CrossAttention(dim)
+        self.plan_bev_attn = CrossAttention(dim)
+        self.plan_head = mlp(dim, dim, PLAN_STEPS * 2)
+
+    def run(self, batch: Mapping[str, Any]) -> ModelOutput:
+        img = self.inject("img", batch["img"])
+        bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
+        tokens = bev_tokens(bev)
+        b, q = img.shape[0], self.num_queries
+        out: dict[str, Any] = {}
+
+        # track: agent queries + the ego query, decoded together
+        track_q = self.track_decoder(tokens, self.sdc_query.expand(b, -1, -1))
+        logits, code = self.det_head(track_q[:, :q])
+        out.update(detection_outputs(logits, code))
+
+        # map
+        out["map_seg"] = self.map_seg_head(bev)
+        lanes = self.map_decoder(tokens)
+
+        # motion: the ego query sits at the lidar origin
+        agents = self.inject("track_motion", standardise(track_q))
+        lanes = self.inject("map_motion", standardise(lanes))
+        centres = torch.cat([code[..., :2], code.new_zeros(b, 1, 2)], dim=1)
+        mode_q, trajs, mode_scores = self.motion(agents, centres, [lanes, tokens])
+        out["motion_trajs"] = trajs[:, :q]
+        out["motion_scores"] = mode_scores[:, :q]
+
+        # occ: one query set per future frame, all frames in one batched attention
+        occ_in = self.inject("motion_occ", standardise(mode_q[:, :q]))
+        agent_tok = self.occ_agent(occ_in).amax(dim=2)  # [B, Q, D]
+        frames = OCC_FRAMES
+        keys = (agent_tok.unsqueeze(1) + self.occ_time).flatten(0, 1)  # [B*F, Q, D]
+        cells = (tokens.unsqueeze(1) + self.occ_time).flatten(0, 1)  # [B*F, R*C, D]
+        occ_feat = self.occ_attn(cells, keys).transpose(1, 2).reshape(b * frames, *bev.shape[1:])
+        out["occ_logits"] = self.occ_head(occ_feat).view(b, frames, *self.grid.shape)
+
+        # plan
+        ctx = self.inject("motion_plan", standardise(mode_q))
+        ego_modes = ctx[:, q]  # [B, M, D]
+        cmd = (
+            self.command_embed(checked_command(batch["command"])).unsqueeze(1).expand_as(ego_modes)
+        )
+        ego = self.plan_ego(torch.cat([ego_modes, cmd], dim=-1)).amax(dim=1)
+        ego = (ego + self.ego_status_embed(batch["ego_status"])).unsqueeze(1)
+        ego = self.plan_agent_attn(ego, self.plan_agent(ctx[:, :q]).amax(dim=2))
+        ego = self.plan_bev_attn(ego, tokens)
+        out["plan_traj"] = self.plan_head(ego.squeeze(1)).view(b, PLAN_STEPS, 2).cumsum(dim=1)
+
+        losses: dict[str, Tensor] = {}
+        if has_targets(batch, UNIAD_TARGET_KEYS, type(self).__name__):
+            losses = self.losses(batch, out, logits, code, trajs, mode_scores)
+        return ModelOutput(out, losses)
+
+    def losses(
+        self,
+        batch: Mapping[str, Any],
+        out: dict[str, Any],
+        logits: Tensor,
+        code: Tensor,
+        trajs: Tensor,
+        mode_scores: Tensor,
+    ) -> dict[str, Tensor]:
+        """One unweighted loss per module; ``trajs``/``mode_scores`` include the ego row."""
+
+        matches = match_detections(
+            logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
+        )
+        track = detection_set_loss(logits, code, batch["gt_boxes"], batch["gt_labels"], matches)
+
+        # motion rows: matched agents, then the ego query against the ego's (shorter) future
+        q = self.num_queries
+        pad = AGENT_FUTURE_STEPS - PLAN_STEPS
+        ego_gt = nn.functional.pad(batch["ego_fut_traj"], (0, 0, 0, pad))
+        ego_mask = nn.functional.pad(batch["ego_fut_mask"], (0, pad))
+        rows_pred = [trajs[i, qi] for i, (qi, _) in enumerate(matches)] + [trajs[:, q]]
+        rows_score = [mode_scores[i, qi] for i, (qi, _) in enumerate(matches)]
+        rows_gt = [batch["agent_fut_traj"][i, g] for i, (_, g) in enumerate(matches)] + [ego_gt]
+        rows_mask = [batch["agent_fut_mask"][i, g] for i, (_, g) in enumerate(matches)]
+        motion, _ = wta_trajectory_loss(
+            torch.cat(rows_pred),
+            torch.cat([*rows_score, mode_scores[:, q]]),
+            torch.cat(rows_gt),
+            torch.cat([*rows_mask, ego_mask]),
+        )
+        plan = masked_l2_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
+        return {
+            "track": track,
+            "map": dice_bce_loss(out["map_seg"], batch["map_masks"]),
+            "motion": motion,
+            "occ": dice_bce_loss(out["occ_logits"], batch["occ_future"]),
+            "plan": plan + plan_collision_loss(out["plan_traj"], batch),
+        }

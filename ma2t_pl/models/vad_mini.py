@@ -1,0 +1,213 @@
+"""VAD-mini: a small, pure-torch VAD (vectorized scene representation) for CPU runs.
+
+Agent queries detect, map vector queries regress polylines, motion queries predict six modes per
+agent, and one ego query attends to the agents then the map and plans one trajectory per driving
+command, as VAD (hustvl/VAD) does. The backbone, BEV lifting and query blocks are the ones
+UniAD-mini uses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from datamodules.spec import (
+    AGENT_FUTURE_STEPS,
+    COMMAND_NAMES,
+    DEFAULT_BEV_GRID,
+    DETECTION_CLASSES,
+    EGO_STATUS_FIELDS,
+    MAP_CLASSES,
+    MAP_VECTOR_CLASSES,
+    MAP_VECTOR_POINTS,
+    PLAN_STEPS,
+    BEVGrid,
+)
+from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
+from ma2t_pl.models.backbone import ImageBackbone
+from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder
+from ma2t_pl.models.layers import (
+    CrossAttention,
+    DenseHead,
+    DetectionHead,
+    MotionDecoder,
+    QueryDecoder,
+    bev_tokens,
+    checked_command,
+    detection_outputs,
+    grid_to_unit,
+    mlp,
+    standardise,
+    unit_to_grid,
+)
+from ma2t_pl.models.losses import (
+    detection_set_loss,
+    dice_bce_loss,
+    gather_matched,
+    has_targets,
+    masked_l1_loss,
+    plan_collision_loss,
+    polyline_l1_loss,
+    set_classification_loss,
+    wta_trajectory_loss,
+)
+from ma2t_pl.models.matching import match_detections, match_polylines
+
+VAD_TARGET_KEYS: tuple[str, ...] = (
+    "gt_boxes",
+    "gt_labels",
+    "agent_mask",
+    "agent_fut_traj",
+    "agent_fut_yaw",
+    "agent_fut_mask",
+    "map_masks",
+    "map_vectors",
+    "map_vector_labels",
+    "ego_fut_traj",
+    "ego_fut_mask",
+)
+
+
+class VADMini(EndToEndModel):
+    """Vectorized detection, map, motion and planning on geometric BEV features.
+
+    * Det: ``num_queries`` agent queries against BEV tokens; Hungarian-matched CE + box L1.
+    * Map: ``num_map_queries`` vector queries, each a polyline of MAP_VECTOR_POINTS points (grid
+      units in the loss, metres in the outputs) and a class over MAP_VECTOR_CLASSES +
+      no-object; Hungarian on direction-free point L1 + class cost, loss CE + point L1. An
+      auxiliary dense BEV head adds ``map_seg`` (dice + BCE over MAP_CLASSES) so the map IoU
+      metric applies to VAD-mini too; it is an addition to VAD, reading BEV only.
+    * Motion: agent queries attend to each other and to the map queries; 6 modes x 12 steps,
+      winner-takes-all on GT-matched queries.
+    * Plan: an ego query (learned + ego-status embedding) attends to the agents' motion queries
+      (max over modes), then to the map queries, and outputs a 6-step trajectory per command
+      (``plan_trajs_per_command [B, 3, 6, 2]``); ``plan_traj`` is the one of ``batch['command']``.
+      Loss: L1 on the GT command's trajectory plus the collision term.
+
+    Interface tensors are standardised (LayerNorm without affine) right before injection, so a
+    feature noise budget means the same at every point.
+    """
+
+    module_names = ("det", "map", "motion", "plan")
+    injection_points = (
+        InjectionPoint("img", "camera images [B, N, 3, H, W]", "det", "image", (0.0, 1.0)),
+        InjectionPoint("det", "agent queries [B, Q, D] into Motion", "motion"),
+        InjectionPoint("map", "map vector queries [B, V, D] into Motion and Plan", "motion"),
+        InjectionPoint("motion", "motion queries [B, Q, M, D] into Plan", "plan"),
+        InjectionPoint("plan", "ego query [B, 1, D] into the planning head", "plan"),
+    )
+
+    def __init__(
+        self,
+        grid: BEVGrid = DEFAULT_BEV_GRID,
+        dim: int = 64,
+        bev_size: tuple[int, int] = (32, 32),
+        num_queries: int = 48,
+        num_map_queries: int = 32,
+        modes: int = 6,
+        heights: tuple[float, ...] = DEFAULT_HEIGHTS,
+    ) -> None:
+        super().__init__()
+        self.grid = grid
+        self.backbone = ImageBackbone(dim)
+        self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
+        # det
+        self.det_decoder = QueryDecoder(num_queries, dim, layers=2)
+        self.det_head = DetectionHead(num_queries, dim, len(DETECTION_CLASSES), grid)
+        # map
+        self.map_decoder = QueryDecoder(num_map_queries, dim, layers=2)
+        self.map_cls = mlp(dim, dim, len(MAP_VECTOR_CLASSES) + 1)
+        self.map_pts = mlp(dim, dim, MAP_VECTOR_POINTS * 2)
+        self.map_seg_head = DenseHead(dim, len(MAP_CLASSES), grid.shape)
+        # motion: the context is the map queries
+        self.motion = MotionDecoder(dim, modes, AGENT_FUTURE_STEPS, grid, num_contexts=1)
+        # plan
+        self.ego_query = nn.Parameter(torch.randn(1, 1, dim) * 0.1)
+        self.ego_status_embed = mlp(len(EGO_STATUS_FIELDS), dim, dim)
+        self.plan_agent = mlp(dim, dim, dim)
+        self.plan_agent_attn = CrossAttention(dim)
+        self.plan_map_attn = CrossAttention(dim)
+        self.plan_head = mlp(dim, dim, len(COMMAND_NAMES) * PLAN_STEPS * 2)
+
+    def run(self, batch: Mapping[str, Any]) -> ModelOutput:
+        img = self.inject("img", batch["img"])
+        bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
+        tokens = bev_tokens(bev)
+        b = img.shape[0]
+        out: dict[str, Any] = {}
+
+        det_q = self.det_decoder(tokens)
+        logits, code = self.det_head(det_q)
+        out.update(detection_outputs(logits, code))
+
+        map_q = self.map_decoder(tokens)
+        map_logits = self.map_cls(map_q)
+        map_unit = torch.sigmoid(self.map_pts(map_q)).unflatten(-1, (MAP_VECTOR_POINTS, 2))
+        map_scores, map_labels = map_logits.softmax(-1)[..., :-1].max(-1)
+        out["map_vectors"] = unit_to_grid(map_unit, self.grid)
+        out["map_vector_scores"] = map_scores
+        out["map_vector_labels"] = map_labels
+        out["map_seg"] = self.map_seg_head(bev)
+
+        agents = self.inject("det", standardise(det_q))
+        map_ctx = self.inject("map", standardise(map_q))
+        mode_q, trajs, mode_scores = self.motion(agents, code[..., :2], [map_ctx])
+        out["motion_trajs"] = trajs
+        out["motion_scores"] = mode_scores
+
+        motion_ctx = self.inject("motion", standardise(mode_q))
+        ego = self.ego_query.expand(b, -1, -1) + self.ego_status_embed(
+            batch["ego_status"]
+        ).unsqueeze(1)
+        ego = self.plan_agent_attn(ego, self.plan_agent(motion_ctx).amax(dim=2))
+        ego = self.plan_map_attn(ego, map_ctx)
+        ego = self.inject("plan", standardise(ego))
+        plans = self.plan_head(ego.squeeze(1)).view(b, len(COMMAND_NAMES), PLAN_STEPS, 2).cumsum(2)
+        out["plan_trajs_per_command"] = plans
+        out["plan_traj"] = plans[
+            torch.arange(b, device=plans.device), checked_command(batch["command"])
+        ]
+
+        losses: dict[str, Tensor] = {}
+        if has_targets(batch, VAD_TARGET_KEYS, type(self).__name__):
+            losses = self.losses(batch, out, logits, code, map_logits, map_unit)
+        return ModelOutput(out, losses)
+
+    def losses(
+        self,
+        batch: Mapping[str, Any],
+        out: dict[str, Any],
+        logits: Tensor,
+        code: Tensor,
+        map_logits: Tensor,
+        map_unit: Tensor,
+    ) -> dict[str, Tensor]:
+        """One unweighted loss per module."""
+
+        matches = match_detections(
+            logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
+        )
+        det = detection_set_loss(logits, code, batch["gt_boxes"], batch["gt_labels"], matches)
+
+        gt_unit = grid_to_unit(batch["map_vectors"], self.grid)
+        map_matches = match_polylines(map_logits, map_unit, gt_unit, batch["map_vector_labels"])
+        pts_pred, pts_gt = gather_matched(map_unit, gt_unit, map_matches)
+        vectors = 2.0 * set_classification_loss(
+            map_logits, map_matches, batch["map_vector_labels"]
+        ) + 5.0 * polyline_l1_loss(pts_pred, pts_gt)
+        seg = dice_bce_loss(out["map_seg"], batch["map_masks"])
+
+        traj, gt = gather_matched(out["motion_trajs"], batch["agent_fut_traj"], matches)
+        scores, mask = gather_matched(out["motion_scores"], batch["agent_fut_mask"], matches)
+        motion, _ = wta_trajectory_loss(traj, scores, gt, mask)
+
+        plan = masked_l1_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
+        return {
+            "det": det,
+            "map": vectors + seg,
+            "motion": motion,
+            "plan": plan + plan_collision_loss(out["plan_traj"], batch),
+        }

@@ -1,0 +1,75 @@
+"""UniAD-mini: output contract, losses, eval without targets, determinism, overfitting."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from datamodules.spec import OCC_FRAMES
+from ma2t_pl.models.uniad_mini import UniADMini
+from tests.fake_batch import make_batch
+from tests.models.model_checks import (
+    COARSE_GRID,
+    check_common_outputs,
+    check_deterministic,
+    check_eval_without_targets,
+    check_losses_have_gradients,
+    check_overfits_one_batch,
+    small_model,
+)
+
+
+@pytest.fixture(scope="module")
+def model() -> UniADMini:
+    return small_model("uniad_mini")
+
+
+def test_outputs_follow_the_contract(model: UniADMini) -> None:
+    out = model(make_batch(2)).outputs
+    check_common_outputs(out, 2, 16)
+    assert tuple(out["occ_logits"].shape) == (2, OCC_FRAMES, 64, 64)
+
+
+def test_motion_trajectories_are_offsets_from_the_detected_centre() -> None:
+    model = small_model("uniad_mini")
+    last = model.motion.head.traj[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(0.5)  # every step moves (0.5, 0.5): cumulative offsets 0.5 t
+    out = model(make_batch(1)).outputs
+    steps = torch.arange(1.0, 13.0)[:, None] * 0.5
+    expected = out["det_boxes"][:, :, None, None, :2] + steps
+    torch.testing.assert_close(out["motion_trajs"], expected.expand_as(out["motion_trajs"]))
+
+
+def test_losses_are_finite_and_reach_the_parameters() -> None:
+    check_losses_have_gradients(small_model("uniad_mini", grid=COARSE_GRID))
+
+
+def test_eval_without_targets_gives_outputs_only(model: UniADMini) -> None:
+    out = check_eval_without_targets(model)
+    check_common_outputs(out, 2, 16)
+
+
+def test_partial_targets_are_an_error(model: UniADMini) -> None:
+    batch = make_batch(1)
+    del batch["occ_future"]
+    with pytest.raises(KeyError, match="occ_future"):
+        model(batch)
+
+
+def test_deterministic_given_the_seed() -> None:
+    check_deterministic("uniad_mini")
+
+
+def test_command_changes_the_plan(model: UniADMini) -> None:
+    batch = make_batch(1)
+    plans = []
+    for command in range(3):
+        batch["command"] = torch.tensor([command])
+        plans.append(model(batch).outputs["plan_traj"])
+    assert not torch.equal(plans[0], plans[1]) and not torch.equal(plans[1], plans[2])
+
+
+def test_losses_decrease_when_overfitting_one_batch() -> None:
+    check_overfits_one_batch("uniad_mini")
