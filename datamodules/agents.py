@@ -1,0 +1,177 @@
+"""Traffic simulation: vehicles with IDM car-following along paths, pedestrians, static objects.
+
+Every moving actor follows a :class:`~datamodules.roads.Path` by arc length. A vehicle looks along
+its own path and treats any actor whose box reaches into its corridor as an obstacle (a lead car,
+a crossing pedestrian, cross traffic in a junction), then accelerates by the Intelligent Driver
+Model towards ``min(desired speed, curve speed limit)``. Crossing conflicts between vehicles are
+settled by a fixed priority (rank) so two cars never wait for each other; everyone yields to
+pedestrians. The simulation is vectorised over actors and fully deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from datamodules.roads import PATH_EXTENSION, PATH_STEP, Path
+
+VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
+LOOKAHEAD_POINTS = 24
+LATERAL_ACCEL = 2.2  # m/s^2 allowed in curves
+COMFORT_DECEL = 1.6
+
+
+@dataclass
+class Actor:
+    """One simulated object; ``path`` is None for static ones (pose in ``static_pose``)."""
+
+    instance_id: str
+    category: str
+    size: tuple[float, float, float]  # w, l, h
+    kind: int
+    path: Path | None = None
+    s: float = 0.0
+    speed: float = 0.0
+    desired_speed: float = 0.0
+    rank: float = 0.0  # crossing priority; higher goes first
+    front: float | None = None  # distance centre -> front bumper along the path (default l/2)
+    events: list[tuple[float, float, float]] = field(default_factory=list)  # (t0, t1, speed factor)
+    trigger: tuple[np.ndarray, float] | None = None  # pedestrians: start when ego within radius
+    static_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x, y, yaw
+    parked: bool = False
+
+
+@dataclass
+class ActorState:
+    """Positions of all actors at one instant."""
+
+    xy: np.ndarray  # [N, 2]
+    yaw: np.ndarray  # [N]
+    speed: np.ndarray  # [N]
+
+
+class Simulation:
+    """Steps a fixed set of actors; actor 0 is the ego (a vehicle)."""
+
+    def __init__(self, actors: list[Actor]) -> None:
+        if not actors or actors[0].kind != VEHICLE:
+            raise ValueError("Simulation needs the ego vehicle as actor 0")
+        self.actors = actors
+        paths: list[Path] = []
+        self.path_index = np.full(len(actors), -1)
+        for i, a in enumerate(actors):
+            if a.path is not None:
+                self.path_index[i] = len(paths)
+                paths.append(a.path)
+        n_max = max(len(p.points) for p in paths)
+        self.pts = np.zeros((len(paths), n_max, 2))
+        self.head = np.zeros((len(paths), n_max))
+        self.vlim = np.zeros((len(paths), n_max))
+        self.n_pts = np.array([len(p.points) for p in paths])
+        for k, p in enumerate(paths):
+            n = len(p.points)
+            self.pts[k, :n], self.pts[k, n:] = p.points, p.points[-1]
+            self.head[k, :n], self.head[k, n:] = p.heading, p.heading[-1]
+            self.vlim[k, :n] = p.speed_limit(LATERAL_ACCEL, COMFORT_DECEL, 40.0)
+            self.vlim[k, n:] = 0.0
+        self.kind = np.array([a.kind for a in actors])
+        self.size = np.array([a.size for a in actors], dtype=np.float64)
+        self.s = np.array([a.s for a in actors], dtype=np.float64)
+        self.v = np.array([a.speed for a in actors], dtype=np.float64)
+        self.v0 = np.array([a.desired_speed for a in actors], dtype=np.float64)
+        self.rank = np.array([a.rank for a in actors], dtype=np.float64)
+        self.front = np.array([a.size[1] / 2 if a.front is None else a.front for a in actors])
+        self.started = np.array([a.trigger is None for a in actors])
+        self.static = np.array([a.static_pose for a in actors], dtype=np.float64)
+        self.vehicles = np.flatnonzero(self.kind == VEHICLE)
+        self.walkers = np.flatnonzero(self.kind == PEDESTRIAN)
+        self.time = 0.0
+
+    def _lookup(self, rows: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, heading and speed limit on path ``rows`` at arc length ``s`` (broadcast)."""
+        u = np.clip(s / PATH_STEP, 0, self.n_pts[rows] - 1.000001)
+        i = u.astype(np.int64)
+        f = (u - i)[..., None]
+        xy = self.pts[rows, i] * (1 - f) + self.pts[rows, i + 1] * f
+        return xy, self.head[rows, i], self.vlim[rows, i]
+
+    def state(self) -> ActorState:
+        xy = self.static[:, :2].copy()
+        yaw = self.static[:, 2].copy()
+        moving = self.path_index >= 0
+        p_xy, p_yaw, _ = self._lookup(self.path_index[moving], self.s[moving])
+        xy[moving], yaw[moving] = p_xy, p_yaw
+        return ActorState(xy, yaw, np.where(moving, self.v, 0.0))
+
+    def obstacles(self, st: ActorState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per vehicle: free gap to the nearest obstacle in its corridor, that obstacle's speed
+        along the vehicle's path and its actor index (inf / 0 / -1 when the corridor is clear)."""
+        veh = self.vehicles
+        rows = self.path_index[veh]
+        reach = self.front[veh] + 8.0 + 3.0 * self.v[veh]
+        d = np.linspace(0.0, 1.0, LOOKAHEAD_POINTS)[None, :] * reach[:, None]  # [V, K]
+        q_xy, q_h, _ = self._lookup(rows[:, None], self.s[veh][:, None] + d)
+        # candidate pairs: actors close enough to reach the corridor at all
+        centre_dist = np.linalg.norm(st.xy[None, :, :] - st.xy[veh][:, None, :], axis=-1)
+        close = centre_dist < (reach + 8.0)[:, None]
+        close[np.arange(len(veh)), veh] = False  # not oneself
+        vi, j = np.nonzero(close)
+        best = np.full(len(veh), np.inf)
+        lead_v = np.zeros(len(veh))
+        blocker = np.full(len(veh), -1)
+        if len(vi) == 0:
+            return best, lead_v, blocker
+        dist = np.linalg.norm(st.xy[j][:, None, :] - q_xy[vi], axis=-1)  # [P, K]
+        dpsi = st.yaw[j][:, None] - q_h[vi]
+        w, length = self.size[j, 0][:, None], self.size[j, 1][:, None]
+        lat_ext = np.abs(length / 2 * np.sin(dpsi)) + np.abs(w / 2 * np.cos(dpsi))
+        lon_ext = np.abs(length / 2 * np.cos(dpsi)) + np.abs(w / 2 * np.sin(dpsi))
+        hit = dist < self.size[veh[vi], 0][:, None] / 2 + 0.35 + lat_ext
+        gap = d[vi] - self.front[veh[vi]][:, None] - lon_ext
+        crossing_ok = (self.rank[j] > self.rank[veh[vi]])[:, None] | (
+            (st.speed[j][:, None] > 1.0) & (gap < 8.0)
+        )
+        eligible = (self.kind[j] != VEHICLE)[:, None] | (np.cos(dpsi) > 0.7) | crossing_ok
+        pair_gap = np.where(hit & eligible & (gap > -3.0), gap, np.inf).min(axis=1)
+        np.minimum.at(best, vi, pair_gap)
+        lead = np.isfinite(pair_gap) & (pair_gap == best[vi])
+        along = np.cos(st.yaw[j[lead]] - st.yaw[veh[vi[lead]]])
+        lead_v[vi[lead]] = np.maximum(st.speed[j[lead]] * along, 0.0)
+        blocker[vi[lead]] = j[lead]
+        return best, lead_v, blocker
+
+    def step(self, dt: float, ego_xy: np.ndarray) -> None:
+        st = self.state()
+        veh = self.vehicles
+        gap, lead_v, _ = self.obstacles(st)
+        _, _, vlim = self._lookup(self.path_index[veh], self.s[veh])
+        factor = np.ones(len(veh))
+        for n, i in enumerate(veh):
+            for t0, t1, f in self.actors[i].events:
+                if t0 <= self.time < t1:
+                    factor[n] = f
+        v_des = np.maximum(np.minimum(self.v0[veh] * factor, vlim), 0.05)
+        v = self.v[veh]
+        a_max, b, s0, headway = 1.6, 2.5, 2.0, 1.3
+        s_star = s0 + v * headway + v * (v - lead_v) / (2 * np.sqrt(a_max * b))
+        interaction = np.where(
+            np.isfinite(gap), (np.maximum(s_star, s0) / np.maximum(gap, 0.1)) ** 2, 0
+        )
+        acc = a_max * (1 - (v / v_des) ** 4 - interaction)
+        acc = np.clip(acc, -8.0, a_max)
+        new_v = np.maximum(v + acc * dt, 0.0)
+        self.s[veh] += (v + new_v) / 2 * dt
+        self.v[veh] = new_v
+        walk = self.walkers
+        if len(walk):
+            for i in walk[~self.started[walk]]:
+                centre, radius = self.actors[i].trigger  # type: ignore[misc]
+                if np.linalg.norm(ego_xy - centre) < radius:
+                    self.started[i] = True
+            rows = self.path_index[walk]
+            end = (self.n_pts[rows] - 1) * PATH_STEP - PATH_EXTENSION  # stop where the path ends
+            going = self.started[walk] & (self.s[walk] < end)
+            self.v[walk] = np.where(going, self.v0[walk], 0.0)
+            self.s[walk] += self.v[walk] * dt
+        self.time += dt

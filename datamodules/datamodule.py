@@ -1,0 +1,364 @@
+"""``NuScenesDataModule``: any nuScenes dataroot (synthetic or real) as batches of the spec layout.
+
+``prepare_data`` (once per node) generates the embedded synthetic dataroot when none is given and
+preprocesses every scene once into the content-keyed cache (:mod:`datamodules.cache`): targets as
+one ``.npz`` per scene, images resized into one uint8 ``.npy`` per scene, memory-mapped, so
+``__getitem__`` only slices. Train and val are split by scene: ``split="tail"`` makes the last
+``val_scenes`` scenes (by name) the val set, ``split="official"`` uses the devkit's nuScenes split
+(``mini_train``/``mini_val`` for v1.0-mini, ``train``/``val`` otherwise). The test loader reads
+the val scenes (nuScenes test has no annotations).
+
+Val and test loaders keep scene order and are never shuffled. Under DDP they use
+:class:`SceneBlockSampler`, a ``DistributedSampler`` that gives each rank whole scenes without
+padding; Lightning 2.6 (``data_connector._requires_distributed_sampler``) leaves a loader alone
+whose sampler already is a ``DistributedSampler``, so no eval sample is duplicated. Ranks may get
+different numbers of batches: reduce metrics at epoch end (torchmetrics), not with per-step
+``sync_dist``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lightning.pytorch import LightningDataModule
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from tqdm import tqdm
+
+from datamodules import cache, map_raster, nuscenes_reader, targets
+from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, load_image
+from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, BEVGrid
+
+_PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
+_STRINGS = ("sample_token", "scene_token")
+
+
+def preprocess_scene(
+    tables: NuScenesTables,
+    scene_index: int,
+    layers: map_raster.MapLayers,
+    image_size: tuple[int, int],
+    grid: BEVGrid,
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """All targets of one scene stacked over its samples, and its images uint8 [S, N, 3, H, W]."""
+    scene = tables.scene_inputs(scene_index)
+    tokens = tables.scene_samples[scene_index]
+    rows: list[dict[str, np.ndarray]] = []
+    images = np.zeros((len(tokens), len(CAMERA_NAMES), 3, image_size[1], image_size[0]), np.uint8)
+    for frame, token in enumerate(tokens):
+        cams = tables.cameras(token)
+        row = targets.sample_targets(scene, frame, grid)
+        row.update(map_raster.map_targets(layers, scene.lidar2global[frame], grid))
+        row.update(
+            targets.camera_targets(
+                scene.lidar2global[frame],
+                np.stack([c.cam2global for c in cams]),
+                np.stack([c.intrinsic for c in cams]),
+                np.array([c.size for c in cams], np.float64),
+                image_size,
+            )
+        )
+        for k, cam in enumerate(cams):
+            images[frame, k] = load_image(cam.image_path, cam.size, image_size).transpose(2, 0, 1)
+        rows.append(row)
+    arrays = {key: np.stack([r[key] for r in rows]) for key in rows[0]}
+    for key in _PACKED:
+        arrays[key] = np.packbits(arrays[key].astype(bool), axis=-1)
+    arrays["timestamp"] = scene.timestamps
+    arrays["sample_token"] = np.array(tokens, dtype=str)
+    arrays["scene_token"] = np.array([tables.scenes[scene_index]["token"]] * len(tokens), str)
+    return arrays, images
+
+
+class NuScenesSamples(Dataset):
+    """The cached samples of some scenes; ``__getitem__`` slices in-memory arrays and mmaps."""
+
+    def __init__(self, folder: Path, scenes: Sequence[dict[str, Any]], grid: BEVGrid) -> None:
+        self.folder = Path(folder)
+        self.scenes = list(scenes)
+        self.grid = grid
+        self.arrays = [cache.load_npz(self.folder / s["targets"]) for s in self.scenes]
+        self.index = [(k, f) for k, s in enumerate(self.scenes) for f in range(s["samples"])]
+        self._images: dict[int, np.ndarray] = {}
+
+    @property
+    def scene_lengths(self) -> list[int]:
+        return [s["samples"] for s in self.scenes]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _scene_images(self, k: int) -> np.ndarray:
+        if k not in self._images:  # opened lazily so each worker maps its own view
+            self._images[k] = np.load(
+                self.folder / self.scenes[k]["images"], mmap_mode="r", allow_pickle=False
+            )
+        return self._images[k]
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        k, frame = self.index[i]
+        arr = self.arrays[k]
+        sample: dict[str, Any] = {}
+        for key, value in arr.items():
+            if key in _STRINGS:
+                sample[key] = str(value[frame])
+            elif key in _PACKED:
+                bits = np.unpackbits(value[frame], axis=-1, count=self.grid.width)
+                sample[key] = torch.from_numpy(bits.astype(np.float32))
+            else:
+                sample[key] = torch.from_numpy(np.array(value[frame]))
+        sample["agent_mask"] = sample["agent_mask"].bool()
+        img = np.asarray(self._scene_images(k)[frame], dtype=np.float32) / 255.0
+        sample["img"] = torch.from_numpy(img)
+        sample["scene_index"] = torch.tensor(self.scenes[k]["index"], dtype=torch.int64)
+        sample["frame_index"] = torch.tensor(frame, dtype=torch.int64)
+        return sample
+
+
+def collate_samples(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stack tensors along a new batch axis; strings become lists (spec batch layout)."""
+    out: dict[str, Any] = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else values
+    return out
+
+
+class SceneBlockSampler(DistributedSampler):
+    """Eval sampler for DDP: each rank gets consecutive whole scenes, in order, none repeated.
+
+    Scene ``s`` goes to the rank whose share of the samples holds the scene's midpoint, so ranks
+    get about the same number of samples and a metric that follows instances never sees a scene
+    split across ranks.
+    """
+
+    def __init__(self, dataset: NuScenesSamples, num_replicas: int, rank: int) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
+        lengths = np.array(dataset.scene_lengths)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        total = max(int(lengths.sum()), 1)
+        owner = np.minimum(((starts + lengths / 2) * num_replicas) // total, num_replicas - 1)
+        self.indices = [
+            int(i)
+            for s, start in enumerate(starts)
+            if owner[s] == rank
+            for i in range(start, start + lengths[s])
+        ]
+        self.num_samples = len(self.indices)
+        self.total_size = int(lengths.sum())
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+
+def official_split(version: str) -> tuple[set[str], set[str]]:
+    """The devkit's (train, val) scene names for a nuScenes version."""
+    try:
+        from nuscenes.utils.splits import create_splits_scenes
+    except ImportError as err:
+        raise ValueError(
+            "split='official' needs nuscenes-devkit (pip install 'ma2t-pl[nuscenes]')"
+        ) from err
+    splits = create_splits_scenes(verbose=False)
+    if version == "v1.0-mini":
+        return set(splits["mini_train"]), set(splits["mini_val"])
+    return set(splits["train"]), set(splits["val"])
+
+
+class NuScenesDataModule(LightningDataModule):
+    """Batches of the spec layout from a nuScenes dataroot, or from the embedded synthetic one.
+
+    Args:
+        dataroot: a nuScenes dataroot; ``None`` generates the synthetic one (``synthetic_scenes``
+            scenes, ``seed``) under the cache root on first use.
+        version: the table folder inside the dataroot.
+        image_size: (width, height) the images are resized to; intrinsics follow.
+        bev_grid: the BEV raster all map / occupancy targets use.
+        cache_dir: cache root (default ``$MA2T_CACHE`` or ``~/.cache/ma2t-pl``).
+        split: ``"tail"`` (last ``val_scenes`` scenes by name are val) or ``"official"``.
+        generate_if_missing: generate the synthetic dataroot at ``dataroot`` if it is absent.
+    """
+
+    def __init__(
+        self,
+        dataroot: str | None = None,
+        version: str = "v1.0-trainval",
+        image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+        bev_grid: BEVGrid = BEVGrid(),  # noqa: B008 (frozen dataclass)
+        batch_size: int = 4,
+        num_workers: int = 2,
+        cache_dir: str | None = None,
+        split: str = "tail",
+        val_scenes: int = 8,
+        generate_if_missing: bool = True,
+        synthetic_scenes: int = 38,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if split not in ("tail", "official"):
+            raise ValueError(f"split must be 'tail' or 'official', got {split!r}")
+        if len(image_size) != 2 or min(image_size) <= 0:
+            raise ValueError(f"image_size must be (width, height) > 0, got {image_size}")
+        if batch_size < 1 or num_workers < 0:
+            raise ValueError("batch_size must be >= 1 and num_workers >= 0")
+        self.version = version
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.grid = bev_grid
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.cache_root = Path(cache_dir) if cache_dir else cache.default_cache_root()
+        self.split = split
+        self.val_scenes = val_scenes
+        self.generate_if_missing = generate_if_missing
+        self.synthetic_scenes = synthetic_scenes
+        self.seed = seed
+        self.dataroot = Path(dataroot) if dataroot else self._synthetic_root()
+        self.train_set: NuScenesSamples | None = None
+        self.val_set: NuScenesSamples | None = None
+
+    def _synthetic_root(self) -> Path:
+        name = f"synthetic-{self.seed}-{self.synthetic_scenes}"
+        if self.image_size != DEFAULT_IMAGE_SIZE:
+            name += f"-{self.image_size[0]}x{self.image_size[1]}"
+        return self.cache_root / name
+
+    def _ensure_dataroot(self) -> None:
+        if self.dataroot.exists() or not self.generate_if_missing:
+            return
+        from datamodules.generate import generate_dataroot
+
+        tmp = self.dataroot.with_name(f".{self.dataroot.name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            generate_dataroot(
+                tmp, self.synthetic_scenes, self.seed, image_size=self.image_size,
+                version=self.version,
+            )  # fmt: skip
+            os.rename(tmp, self.dataroot)
+        except OSError:
+            if not self.dataroot.exists():
+                raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def cache_folder(self) -> Path:
+        """The cache folder of this dataroot and these settings (hashes the table and map files)."""
+        if not self.dataroot.is_dir():
+            raise DatasetFormatError(f"dataroot {str(self.dataroot)!r} does not exist")
+        table_dir = self.dataroot / self.version
+        files = [table_dir / f"{t}.json" for t in nuscenes_reader.TABLES]
+        for f in files:
+            if not f.is_file():
+                raise DatasetFormatError(f"missing nuScenes table {str(f)!r}")
+        maps = sorted((self.dataroot / "maps" / "expansion").glob("*.json"))
+        code = [Path(m.__file__) for m in (nuscenes_reader, targets, map_raster)]
+        key = cache.cache_key(
+            {
+                "data": cache.files_digest(files + maps, self.dataroot),
+                "code": cache.files_digest(code, code[0].parent),
+                "version": self.version,
+                "image_size": list(self.image_size),
+                "grid": [self.grid.x_min, self.grid.x_max, self.grid.y_min, self.grid.y_max,
+                         self.grid.resolution],
+            }
+        )  # fmt: skip
+        return self.cache_root / "targets" / key
+
+    def build_cache(self) -> Path:
+        """Preprocess every scene into the cache unless a finished cache exists; return it."""
+        folder = self.cache_folder()
+        if cache.read_manifest(folder) is not None:
+            return folder
+        tables = NuScenesTables(self.dataroot, self.version)
+        layers: dict[str, map_raster.MapLayers] = {}
+        scenes = []
+        for i, scene in enumerate(tqdm(tables.scenes, desc="preprocessing scenes", unit="scene")):
+            location = tables.location(i)
+            if location not in layers:
+                layers[location] = map_raster.load_map_expansion(tables.map_file(location))
+            stem = f"scene_{i:04d}"
+            arrays, images = preprocess_scene(
+                tables, i, layers[location], self.image_size, self.grid
+            )
+            cache.save_npz(folder / f"{stem}.npz", arrays)
+            cache.save_npy(folder / f"{stem}_img.npy", images)
+            scenes.append(
+                {
+                    "index": i,
+                    "name": scene["name"],
+                    "token": scene["token"],
+                    "samples": len(images),
+                    "targets": f"{stem}.npz",
+                    "images": f"{stem}_img.npy",
+                }
+            )
+        cache.write_manifest(
+            folder, {"dataroot": str(self.dataroot), "version": self.version, "scenes": scenes}
+        )
+        return folder
+
+    def prepare_data(self) -> None:
+        self._ensure_dataroot()
+        self.build_cache()
+
+    def _split(self, scenes: list[dict[str, Any]]) -> tuple[list[dict], list[dict]]:
+        if self.split == "official":
+            train_names, val_names = official_split(self.version)
+            train = [s for s in scenes if s["name"] in train_names]
+            val = [s for s in scenes if s["name"] in val_names]
+        else:
+            if not 0 < self.val_scenes < len(scenes):
+                raise ValueError(
+                    f"val_scenes={self.val_scenes} must be between 1 and the number of scenes "
+                    f"minus one ({len(scenes) - 1}) for {str(self.dataroot)!r}"
+                )
+            ordered = sorted(scenes, key=lambda s: s["name"])
+            train, val = ordered[: -self.val_scenes], ordered[-self.val_scenes :]
+        if not train or not val:
+            raise ValueError(f"split {self.split!r} leaves no train or no val scenes")
+        return train, val
+
+    def setup(self, stage: str | None = None) -> None:
+        self._ensure_dataroot()
+        folder = self.build_cache()
+        manifest = cache.read_manifest(folder)
+        assert manifest is not None
+        train, val = self._split(manifest["scenes"])
+        self.train_set = NuScenesSamples(folder, train, self.grid)
+        self.val_set = NuScenesSamples(folder, val, self.grid)
+
+    def _loader(self, dataset: NuScenesSamples | None, train: bool) -> DataLoader:
+        if dataset is None:
+            raise RuntimeError("call setup() before asking for a dataloader")
+        sampler = None
+        trainer = self.trainer
+        if not train and trainer is not None and trainer.world_size > 1:
+            sampler = SceneBlockSampler(dataset, trainer.world_size, trainer.global_rank)
+        return DataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            shuffle=train,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            collate_fn=collate_samples,
+            persistent_workers=self.num_workers > 0,
+            drop_last=False,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, train=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_set, train=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.val_set, train=False)
