@@ -52,9 +52,7 @@ def load_model_weights(model: nn.Module, path: Path) -> None:
     own = model.state_dict()
     missing = sorted(set(own) - set(weights))
     unexpected = sorted(set(weights) - set(own))
-    wrong_shape = sorted(
-        k for k in set(own) & set(weights) if own[k].shape != weights[k].shape
-    )
+    wrong_shape = sorted(k for k in set(own) & set(weights) if own[k].shape != weights[k].shape)
     if missing or unexpected or wrong_shape:
         raise ValueError(
             f"checkpoint {path} does not fit {class_path(model)}: "

@@ -64,7 +64,7 @@ class DrivingModule(LightningModule):
         self.model = model
         self.adversary = adversary
         if adversary is not None:
-            adversary.validate(model)
+            adversary.validate_for(model)
         self.clean_loss_weight = clean_loss_weight
         self.module_names: tuple[str, ...] = tuple(model.module_names)
         self.loss_weights: dict[str, float] = {name: 1.0 for name in self.module_names}
@@ -87,9 +87,7 @@ class DrivingModule(LightningModule):
         else:
             with attack_mode(self.model, self.adversary.bn_mode):
                 attack = pgd_attack(self.model, batch, self.adversary, self.loss_weights)
-            noise = NoiseInjector(
-                points=set(attack.noise), noise=attack.noise, requires_grad=False
-            )
+            noise = NoiseInjector(points=set(attack.noise), noise=attack.noise, requires_grad=False)
             losses = self.model(batch, noise=noise).losses
             total = self.weighted_loss(losses)
             if self.clean_loss_weight > 0:
@@ -111,9 +109,7 @@ class DrivingModule(LightningModule):
 
         bsz = batch["img"].shape[0]
         self.log("train/loss", total, prog_bar=True, batch_size=bsz)
-        self.log_dict(
-            {f"train/loss_{k}": v.detach() for k, v in losses.items()}, batch_size=bsz
-        )
+        self.log_dict({f"train/loss_{k}": v.detach() for k, v in losses.items()}, batch_size=bsz)
         if clean_losses is not None:
             self.log_dict(
                 {f"train/clean_loss_{k}": v.detach() for k, v in clean_losses.items()},
@@ -136,9 +132,7 @@ class DrivingModule(LightningModule):
             batch_size=bsz,
             sync_dist=True,
         )
-        self.log(
-            f"{stage}/loss", self.weighted_loss(out.losses), batch_size=bsz, sync_dist=True
-        )
+        self.log(f"{stage}/loss", self.weighted_loss(out.losses), batch_size=bsz, sync_dist=True)
         metrics = self.val_metrics if stage == "val" else self.test_metrics
         metrics.update(out.outputs, batch)
 
@@ -158,7 +152,9 @@ class DrivingModule(LightningModule):
         values = {}
         for key, value in metrics.compute().items():
             if isinstance(value, Mapping):
-                values.update({f"{key}_{k}" if not k.startswith(key) else k: v for k, v in value.items()})
+                values.update(
+                    {f"{key}_{k}" if not k.startswith(key) else k: v for k, v in value.items()}
+                )
             else:
                 values[key] = value
         self.log_dict({k: float(v) for k, v in values.items()}, sync_dist=False)

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
-from tests.datamodules.constructed import EGO_X, FRAMES, IMAGE_SIZE, LIDAR_AHEAD, LIDAR_UP
 
 from datamodules import targets
 from datamodules.nuscenes_reader import NuScenesTables, load_image
 from datamodules.spec import CAMERA_NAMES
+from tests.datamodules.constructed import EGO_X, FRAMES, IMAGE_SIZE, LIDAR_AHEAD, LIDAR_UP
 
 
 def test_scenes_in_name_order_with_their_samples(dataroot):

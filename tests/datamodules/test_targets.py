@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tests.datamodules.constructed import EGO_X, LIDAR_AHEAD, LIDAR_UP
 
 from datamodules import map_raster, targets
 from datamodules.nuscenes_reader import NuScenesTables
@@ -17,6 +16,7 @@ from datamodules.spec import (
     MAP_VECTOR_CLASSES,
     BEVGrid,
 )
+from tests.datamodules.constructed import EGO_X, LIDAR_AHEAD, LIDAR_UP
 
 GRID = BEVGrid()  # 64 x 64 cells of 1 m; cell (i, j) centre = (-31.5 + j, -31.5 + i)
 
