@@ -1,0 +1,5 @@
+"""Lightning callbacks of ma2t-pl."""
+
+from callbacks.dwaa import DWAA
+
+__all__ = ["DWAA"]

@@ -39,6 +39,8 @@ map vectors, ``Hb x Wb`` the BEV grid)::
     map_vectors       float32 [B, V, 20, 2]     polylines (x, y), MAP_VECTOR_CLASSES
     map_vector_labels int64   [B, V]            -1 = padding
     occ_future        float32 [B, 5, Hb, Wb]    OCC_CLASSES occupancy, current + 4 future frames
+    occ_mask          float32 [B, 5]            1 where that frame exists (0 past the scene end)
+    lidar2global      float32 [B, 4, 4]         the sample's lidar frame -> global frame
     scene_index       int64   [B]               index of the scene in the dataset
     frame_index       int64   [B]               index of the sample within its scene
     timestamp         int64   [B]               microseconds, as nuScenes

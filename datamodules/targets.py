@@ -210,9 +210,11 @@ def sample_targets(scene: SceneInputs, frame: int, grid: BEVGrid) -> dict[str, n
     status = ego_status(scene.ego2global[first : frame + 1], scene.timestamps[first : frame + 1])
 
     occ = np.zeros((OCC_FRAMES, *grid.shape), np.uint8)
+    occ_mask = np.zeros(OCC_FRAMES, np.float32)
     for k in range(OCC_FRAMES):
         if frame + k >= n_frames:
             break
+        occ_mask[k] = 1.0
         frame_boxes = scene.boxes[frame + k]
         vehicles = np.flatnonzero(np.isin(frame_boxes.label, _OCC_LABELS))
         occ[k] = fill_boxes(boxes_in_frame(_take(frame_boxes, vehicles), global2lidar), grid)
@@ -230,6 +232,8 @@ def sample_targets(scene: SceneInputs, frame: int, grid: BEVGrid) -> dict[str, n
         "command": np.int64(planning_command(ego_traj, ego_mask)),
         "ego_status": status.astype(np.float32),
         "occ_future": occ,
+        "occ_mask": occ_mask,
+        "lidar2global": lidar2global.astype(np.float32),
     }
 
 

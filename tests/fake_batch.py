@@ -167,6 +167,8 @@ def make_batch(
         "map_vectors": vectors * (vector_labels >= 0)[..., None, None],
         "map_vector_labels": vector_labels,
         "occ_future": occ,
+        "occ_mask": torch.ones(b, occ.shape[1]),
+        "lidar2global": torch.eye(4).expand(b, 4, 4).clone(),
         "scene_index": torch.zeros(b, dtype=torch.long),
         "frame_index": torch.arange(b),
         "timestamp": torch.arange(b) * 500_000,

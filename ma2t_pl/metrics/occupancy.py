@@ -84,6 +84,9 @@ class OccupancyIoU(Metric):
         target = field(batch, "occ_future", "batch", shape)
         same_batch(logits, target)
         pred, truth = logits > 0, target > 0.5
+        if "occ_mask" in batch:  # frames past the scene's end are unknown, not empty
+            known = batch["occ_mask"].to(target.device)[..., None, None] > 0
+            pred, truth = pred & known, truth & known
         everywhere = torch.ones_like(self.near)
         self.near_counts += occupancy_counts(pred, truth, self.near).to(self.near_counts.dtype)
         self.far_counts += occupancy_counts(pred, truth, everywhere).to(self.far_counts.dtype)

@@ -27,10 +27,13 @@ def _zero(*preds: Tensor) -> Tensor:
     return sum(p.sum() for p in preds) * 0.0
 
 
-def dice_bce_loss(logits: Tensor, target: Tensor, dice_weight: float = 1.0) -> Tensor:
+def dice_bce_loss(
+    logits: Tensor, target: Tensor, dice_weight: float = 1.0, mask: Tensor | None = None
+) -> Tensor:
     """BCE over all cells plus soft dice per (sample, channel) map, averaged.
 
-    ``logits`` and ``target`` are ``[B, K, H, W]``; target in {0, 1}.
+    ``logits`` and ``target`` are ``[B, K, H, W]``; target in {0, 1}. ``mask`` ``[B, K]`` leaves
+    out unknown maps (occupancy frames past a scene's end).
     """
 
     if logits.shape != target.shape:
@@ -38,11 +41,15 @@ def dice_bce_loss(logits: Tensor, target: Tensor, dice_weight: float = 1.0) -> T
             f"dense target shape {tuple(target.shape)} != prediction {tuple(logits.shape)}"
         )
     target = target.to(logits.dtype)
-    bce = F.binary_cross_entropy_with_logits(logits, target)
+    if mask is None:
+        mask = torch.ones(logits.shape[:2], dtype=logits.dtype, device=logits.device)
+    mask = mask.to(logits.dtype)
+    count = mask.sum().clamp_min(1.0)
+    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean((-2, -1))
     prob = logits.sigmoid().flatten(2)
     tgt = target.flatten(2)
     dice = 1 - (2 * (prob * tgt).sum(-1) + 1) / (prob.sum(-1) + tgt.sum(-1) + 1)
-    return bce + dice_weight * dice.mean()
+    return ((bce + dice_weight * dice) * mask).sum() / count
 
 
 def set_classification_loss(

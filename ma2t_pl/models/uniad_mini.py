@@ -217,6 +217,8 @@ class UniADMini(EndToEndModel):
             "track": track,
             "map": dice_bce_loss(out["map_seg"], batch["map_masks"]),
             "motion": motion,
-            "occ": dice_bce_loss(out["occ_logits"], batch["occ_future"]),
+            "occ": dice_bce_loss(
+                out["occ_logits"], batch["occ_future"], mask=batch.get("occ_mask")
+            ),
             "plan": plan + plan_collision_loss(out["plan_traj"], batch),
         }

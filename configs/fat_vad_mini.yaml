@@ -1,0 +1,47 @@
+# FGSM adversarial training (F-AT, Goodfellow et al.) of VAD-mini, fine-tuned from the vanilla checkpoint.
+#   ma2t fit --config configs/vanilla_vad_mini.yaml      # first, once: the vanilla model
+#   ma2t fit --config configs/fat_vad_mini.yaml
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  max_epochs: 3
+  precision: 32-true
+  log_every_n_steps: 25
+  gradient_clip_val: 5.0
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: fat_vad_mini
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/plan_l2_at_avg
+        mode: min
+        save_last: true
+        filename: best-{epoch:02d}
+        dirpath: runs/fat_vad_mini/checkpoints
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+model:
+  model:
+    class_path: ma2t_pl.models.VADMini
+  init_checkpoint: runs/vanilla_vad_mini/checkpoints/last.ckpt
+  lr: 0.0005
+  weight_decay: 0.01
+  warmup_steps: 20
+  clean_loss_weight: 0.5
+  adversary:
+    points:
+      img: {norm: linf, eps: 0.031373, step_size: 0.031373}   # one full-size sign step
+    steps: 1
+    random_start: false
+    objective: total
+    bn_mode: eval
+data:
+  dataroot: null
+  version: v1.0-trainval
+  batch_size: 4
+  num_workers: 2
