@@ -79,7 +79,42 @@ def data_main(args: list[str]) -> None:
         print(f"wrote {out}")
 
 
-COMMANDS = {"data": data_main}
+def baselines_main(args: list[str]) -> dict[str, float]:
+    parser = argparse.ArgumentParser(
+        prog="ma2t baselines",
+        description="Trivial baselines on the validation split: the numbers a model must beat.",
+    )
+    parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
+    parser.add_argument("--version", default="v1.0-trainval")
+    parser.add_argument("--val-scenes", type=int, default=8)
+    parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--out", type=Path, default=None, help="also write the numbers as JSON")
+    ns = parser.parse_args(args)
+
+    import json
+
+    from datamodules.datamodule import NuScenesDataModule
+    from ma2t_pl.baselines import baseline_report
+
+    dm = NuScenesDataModule(
+        dataroot=ns.dataroot,
+        version=ns.version,
+        val_scenes=ns.val_scenes,
+        cache_dir=ns.cache_dir,
+        num_workers=0,
+        batch_size=32,
+    )
+    dm.prepare_data()
+    dm.setup("fit")
+    report = baseline_report(dm.train_dataloader(), dm.val_dataloader())
+    text = json.dumps(report, indent=2)
+    print(text)
+    if ns.out is not None:
+        ns.out.write_text(text + "\n")
+    return report
+
+
+COMMANDS = {"data": data_main, "baselines": baselines_main}
 
 
 def main(args: list[str] | None = None) -> Any:
