@@ -140,8 +140,8 @@ class DWAA(pl.Callback):
     ) -> None:
         if isinstance(interval, bool) or not isinstance(interval, int) or interval <= 0:
             raise ValueError(f"DWAA.interval must be an integer > 0, got {interval!r}")
-        if not 0 <= r < 1:
-            raise ValueError(f"DWAA.r (time decay) must be in [0, 1), got {r!r}")
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0 <= r <= 1:
+            raise ValueError(f"DWAA.r (time decay) must be in [0, 1], got {r!r}")
         if rule not in RULES:
             raise ValueError(f"DWAA.rule must be one of {', '.join(RULES)}, got {rule!r}")
         if not temperature > 0:
