@@ -138,7 +138,12 @@ def test_state_round_trip_continues_exactly(tmp_path):
 
 @pytest.mark.parametrize(
     ("kwargs", "option"),
-    [({"interval": 0}, "DWAA.interval"), ({"r": 1.0}, "DWAA.r"), ({"rule": "dwa"}, "DWAA.rule")],
+    [
+        ({"interval": 0}, "DWAA.interval"),
+        ({"r": 1.5}, "DWAA.r"),
+        ({"r": -0.1}, "DWAA.r"),
+        ({"rule": "dwa"}, "DWAA.rule"),
+    ],
 )
 def test_bad_options_are_named(kwargs, option):
     with pytest.raises(ValueError, match=option):
