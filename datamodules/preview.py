@@ -97,14 +97,22 @@ def render_preview(
 ) -> Path:
     """Write the preview of sample ``index`` of a dataroot, a NuScenesDataModule or one sample.
 
-    A dataroot or datamodule is indexed over its train then val samples; a sample dict (one
+    A dataroot is indexed over all its samples in scene order, a datamodule over its train then
+    val samples; a sample dict (one
     dataset item, no batch axis) is drawn as given and needs ``grid`` if not the default one.
     """
-    from datamodules.datamodule import NuScenesDataModule
+    from datamodules import cache
+    from datamodules.datamodule import NuScenesDataModule, NuScenesSamples
 
     if isinstance(source, (str, Path)):
-        source = NuScenesDataModule(str(source), version, num_workers=0)
-    if isinstance(source, NuScenesDataModule):
+        dm = NuScenesDataModule(str(source), version, num_workers=0, generate_if_missing=False)
+        folder = dm.build_cache()
+        scenes = cache.read_manifest(folder)["scenes"]  # every scene: a preview needs no split
+        samples = NuScenesSamples(folder, scenes, dm.grid)
+        if not 0 <= index < len(samples):
+            raise IndexError(f"sample index {index} is outside 0..{len(samples) - 1} of {source}")
+        grid, sample = dm.grid, samples[index]
+    elif isinstance(source, NuScenesDataModule):
         if source.train_set is None:
             source.setup("fit")
         grid = source.grid

@@ -119,3 +119,18 @@ def test_unknown_injection_point_is_named_at_startup(
                 "--model.adversary.points={'tracks': {'norm': 'linf', 'eps': 0.1}}",
             ]
         )
+
+
+def test_data_generate_and_preview_commands(small_dataroot: Path, tmp_path: Path):
+    out = tmp_path / "gen"
+    main(["data", "generate", f"--out={out}", "--scenes=1", "--seed=3", "--image-size", "32", "18"])
+    assert (out / "v1.0-trainval" / "sample.json").is_file()
+    assert len(list((out / "samples" / "CAM_FRONT").glob("*.jpg"))) == 40
+    png = tmp_path / "preview.png"
+    main(["data", "preview", f"--dataroot={small_dataroot}", "--version=v1.0-mini", f"--out={png}"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_unknown_command_names_the_choices():
+    with pytest.raises(SystemExit, match="unknown command 'trian'.*fit"):
+        main(["trian"])
