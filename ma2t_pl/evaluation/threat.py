@@ -1,0 +1,105 @@
+"""The image threat model of the evaluation attacks and what every evaluation attack returns.
+
+Budget mapping. All image budgets are in our [0, 1] pixels and apply per sample to the whole
+``img`` tensor ``[N, 3, H, W]`` (all six cameras together).
+
+- The paper's l-inf 0.2 is in its models' pipeline units (0-255 pixels normalised with std 1),
+  so it is ``0.2 / 255`` here (:func:`ma2t_pl.adversary.image_budget_from_paper`); its l1 and l2
+  budgets (240 and 288,000) are derived from that l-inf and the nuScenes image size and have no
+  meaningful counterpart at our image size.
+- Our training configs use l-inf 8/255 (the public MA2T code); the evaluation default is the same
+  (:data:`EVAL_LINF_EPS`), so evaluation attacks the budget the robust models were trained for.
+- The l2 and l1 defaults are the common CIFAR-10 budgets (l2 0.5, l1 12 on ``n = 3072`` pixel
+  values) scaled to ``n`` pixel values by ``sqrt(n / 3072)`` and ``n / 3072``: the scaling that
+  keeps the per-coordinate size of a perturbation spread over all coordinates. For
+  ``6 x 3 x 72 x 128`` images (``n = 165,888``) that is l2 3.67 and l1 648
+  (:func:`default_image_eps`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from torch import Tensor
+
+from ma2t_pl.adversary.norms import DEFAULT_L1_SPARSITY, L1, L2, NORM_NAMES, Linf, Norm, NormName
+
+IMAGE_POINT = "img"
+"""The injection point every image attack perturbs (both mini models declare it)."""
+EVAL_LINF_EPS = 8 / 255
+CIFAR_PIXEL_VALUES = 3 * 32 * 32
+CIFAR_L2_EPS = 0.5
+CIFAR_L1_EPS = 12.0
+
+
+def default_image_eps(norm: NormName, image_shape: tuple[int, ...]) -> float:
+    """The evaluation budget of ``norm`` for one sample's images of shape ``[N, 3, H, W]``."""
+    if norm not in NORM_NAMES:
+        raise ValueError(f"image budget norm must be one of {', '.join(NORM_NAMES)}, got {norm!r}")
+    ratio = math.prod(image_shape) / CIFAR_PIXEL_VALUES
+    if norm == "linf":
+        return EVAL_LINF_EPS
+    if norm == "l2":
+        return CIFAR_L2_EPS * math.sqrt(ratio)
+    return CIFAR_L1_EPS * ratio
+
+
+@dataclass(frozen=True)
+class ImageBudget:
+    """The ball an attack's image perturbation stays in (per sample, all cameras together)."""
+
+    norm: NormName
+    eps: float
+    l1_sparsity: float = DEFAULT_L1_SPARSITY
+
+    def __post_init__(self) -> None:
+        if self.norm not in NORM_NAMES:
+            raise ValueError(
+                f"ImageBudget.norm must be one of {', '.join(NORM_NAMES)}, got {self.norm!r}"
+            )
+        if not (isinstance(self.eps, (int, float)) and math.isfinite(self.eps) and self.eps > 0):
+            raise ValueError(f"ImageBudget.eps must be a finite number > 0, got {self.eps!r}")
+        if not 0 < self.l1_sparsity <= 1:
+            raise ValueError(f"ImageBudget.l1_sparsity must be in (0, 1], got {self.l1_sparsity}")
+
+    @classmethod
+    def default(cls, norm: NormName, img: Tensor) -> ImageBudget:
+        """The evaluation default of ``norm`` for a batch of images ``[B, N, 3, H, W]``."""
+        return cls(norm, default_image_eps(norm, tuple(img.shape[1:])))
+
+    def make_norm(self, step_size: float) -> Norm:
+        if self.norm == "linf":
+            return Linf(self.eps, step_size)
+        if self.norm == "l2":
+            return L2(self.eps, step_size)
+        return L1(self.eps, step_size, sparsity=self.l1_sparsity)
+
+
+@dataclass
+class AttackOutput:
+    """The worst image perturbation found per sample and what it does.
+
+    ``damage`` is the attack objective per sample at ``adv_img`` (never below ``clean_damage``:
+    the clean image counts as a candidate), ``plan_l2`` the planning L2 per sample there,
+    ``forwards`` the number of per-sample model forwards the attack spent.
+    """
+
+    adv_img: Tensor
+    damage: Tensor
+    clean_damage: Tensor
+    plan_l2: Tensor
+    objective: str
+    forwards: int
+
+
+def clip_to_pixels(delta: Tensor, clean: Tensor) -> Tensor:
+    """Keep ``clean + delta`` in [0, 1]; shrinks every coordinate, so no norm grows."""
+    return (clean + delta).clamp(0.0, 1.0) - clean
+
+
+def clean_images(batch: dict | object) -> Tensor:
+    img = batch.get("img") if isinstance(batch, dict) else None
+    if not isinstance(img, Tensor) or img.dim() != 5:
+        raise ValueError("the batch needs 'img' as a tensor [B, N, 3, H, W] of pixels in [0, 1]")
+    return img
