@@ -8,6 +8,11 @@ one ``.npz`` per scene, images resized into one uint8 ``.npy`` per scene, memory
 (``mini_train``/``mini_val`` for v1.0-mini, ``train``/``val`` otherwise). The test loader reads
 the val scenes (nuScenes test has no annotations).
 
+The train loader is a :class:`ResumableLoader` over a :class:`ResumableSampler`: the shuffle of
+epoch ``e`` depends only on ``(seed, e)`` (and the rank's share under DDP), and the loader's
+position in the epoch goes into the checkpoint (Lightning's stateful-loader protocol), so a run
+resumed from a mid-epoch checkpoint sees exactly the batches the uninterrupted run would have.
+
 Val and test loaders keep scene order and are never shuffled. Under DDP they use
 :class:`SceneBlockSampler`, a ``DistributedSampler`` that gives each rank whole scenes without
 padding; Lightning 2.6 (``data_connector._requires_distributed_sampler``) leaves a loader alone
@@ -159,6 +164,68 @@ class SceneBlockSampler(DistributedSampler):
         return self.num_samples
 
 
+class ResumableSampler(DistributedSampler):
+    """Train sampler: this rank's share of a shuffle fixed by ``(seed, epoch)``.
+
+    The datamodule passes the ``seed_everything`` seed, as Lightning's own DDP sampler does.
+    Lightning calls ``set_epoch`` before every epoch; ``skip`` drops the first samples of the
+    next pass once (a resumed run's already trained part of the epoch). It is a
+    ``DistributedSampler``, so Lightning's DDP leaves it alone (one path for 1 and N processes).
+    """
+
+    def __init__(self, dataset: Dataset, num_replicas: int, rank: int, seed: int) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
+        self.skip = 0
+
+    def __iter__(self) -> Iterator[int]:
+        indices = list(super().__iter__())
+        skip, self.skip = self.skip, 0
+        return iter(indices[skip:])
+
+
+class ResumableLoader(DataLoader):
+    """Train loader whose place in the epoch is saved in and restored from checkpoints.
+
+    Lightning does not prefetch from a loader with a length, so the batches yielded so far are the
+    batches trained so far. A state saved after the epoch's last batch resumes at the start of
+    the next epoch. ``load_state_dict`` sets absolute values, so applying a state twice is
+    harmless.
+
+    The state goes into checkpoints twice: Lightning saves ``_Stateful`` train loaders with the
+    fit loop, but (Lightning issue #20550, open in 2.6) never loads them back when
+    ``configure_optimizers`` asked for ``trainer.estimated_stepping_batches``, as ours does; so
+    :class:`NuScenesDataModule` also saves it in its own ``state_dict`` and applies it to the
+    train loader it builds after a restore.
+    """
+
+    sampler: ResumableSampler
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if not isinstance(self.sampler, ResumableSampler):
+            raise TypeError(f"ResumableLoader needs a ResumableSampler, got {type(self.sampler)}")
+        self.batches_done = 0
+
+    def __iter__(self) -> Iterator[Any]:
+        assert self.batch_size is not None
+        self.batches_done = self.sampler.skip // self.batch_size
+        for batch in super().__iter__():
+            self.batches_done += 1
+            yield batch
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.sampler.epoch, "batches_done": self.batches_done}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        assert self.batch_size is not None
+        epoch, done = int(state["epoch"]), int(state["batches_done"])
+        if done >= len(self):
+            epoch, done = epoch + 1, 0
+        self.sampler.set_epoch(epoch)
+        self.sampler.skip = done * self.batch_size
+        self.batches_done = done
+
+
 def official_split(version: str) -> tuple[set[str], set[str]]:
     """The devkit's (train, val) scene names for a nuScenes version."""
     try:
@@ -223,6 +290,8 @@ class NuScenesDataModule(LightningDataModule):
         self.dataroot = Path(dataroot) if dataroot else self._synthetic_root()
         self.train_set: NuScenesSamples | None = None
         self.val_set: NuScenesSamples | None = None
+        self._train_loader: ResumableLoader | None = None
+        self._train_position: dict[str, int] | None = None  # restored, for the next train loader
 
     def _synthetic_root(self) -> Path:
         name = f"synthetic-{self.seed}-{self.synthetic_scenes}"
@@ -339,14 +408,19 @@ class NuScenesDataModule(LightningDataModule):
     def _loader(self, dataset: NuScenesSamples | None, train: bool) -> DataLoader:
         if dataset is None:
             raise RuntimeError("call setup() before asking for a dataloader")
-        sampler = None
         trainer = self.trainer
-        if not train and trainer is not None and trainer.world_size > 1:
-            sampler = SceneBlockSampler(dataset, trainer.world_size, trainer.global_rank)
-        return DataLoader(
+        world, rank = (trainer.world_size, trainer.global_rank) if trainer else (1, 0)
+        sampler: DistributedSampler | None = None
+        loader_class = DataLoader
+        if train:
+            seed = int(os.environ.get("PL_GLOBAL_SEED", 0))  # as Lightning's own DDP sampler
+            sampler = ResumableSampler(dataset, world, rank, seed=seed)
+            loader_class = ResumableLoader
+        elif world > 1:
+            sampler = SceneBlockSampler(dataset, world, rank)
+        return loader_class(
             dataset,
             batch_size=self.batch_size,
-            shuffle=train,
             sampler=sampler,
             num_workers=self.num_workers,
             collate_fn=collate_samples,
@@ -355,7 +429,25 @@ class NuScenesDataModule(LightningDataModule):
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, train=True)
+        loader = self._loader(self.train_set, train=True)
+        assert isinstance(loader, ResumableLoader)
+        if self._train_position is not None:
+            loader.load_state_dict(self._train_position)
+            self._train_position = None
+        self._train_loader = loader
+        return loader
+
+    def state_dict(self) -> dict[str, Any]:
+        """The train loader's place in the epoch (see :class:`ResumableLoader`)."""
+        if self._train_loader is None:
+            return {}
+        return {"train_loader": self._train_loader.state_dict()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        # Lightning restores the datamodule before it builds the train loader, so the position is
+        # applied in train_dataloader().
+        if "train_loader" in state_dict:
+            self._train_position = dict(state_dict["train_loader"])
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, train=False)

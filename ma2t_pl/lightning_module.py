@@ -11,6 +11,7 @@ attribute, never a buffer, because DDP broadcasts buffers from rank 0 at every f
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -24,6 +25,7 @@ from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
 from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path, load_model_weights
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.metrics import build_metrics
+from ma2t_pl.randomness import seeded
 
 
 class DrivingModule(LightningModule):
@@ -85,7 +87,10 @@ class DrivingModule(LightningModule):
             losses = self.model(batch).losses
             total = self.weighted_loss(losses)
         else:
-            with attack_mode(self.model, self.adversary.bn_mode):
+            with (
+                seeded(self._attack_seed(), batch["img"].device),
+                attack_mode(self.model, self.adversary.bn_mode),
+            ):
                 attack = pgd_attack(self.model, batch, self.adversary, self.loss_weights)
             noise = NoiseInjector(points=set(attack.noise), noise=attack.noise, requires_grad=False)
             losses = self.model(batch, noise=noise).losses
@@ -116,6 +121,13 @@ class DrivingModule(LightningModule):
                 batch_size=bsz,
             )
         return {"loss": total, "module_losses": {k: v.detach() for k, v in losses.items()}}
+
+    def _attack_seed(self) -> int:
+        """The random start of step t on rank k depends only on (seed, t, k): a resumed run draws
+        the same noise as an uninterrupted one, although the global RNG is not checkpointed."""
+        base = int(os.environ.get("PL_GLOBAL_SEED", 0))
+        rank = self.global_rank if self._trainer is not None else 0
+        return (base * 1_000_003 + self.global_step * 1_009 + rank) % (2**63)
 
     def _all_ranks_finite(self, loss: Tensor) -> bool:
         bad = torch.tensor(0.0 if torch.isfinite(loss) else 1.0, device=loss.device)
@@ -149,15 +161,8 @@ class DrivingModule(LightningModule):
         self._log_metrics(self.test_metrics)
 
     def _log_metrics(self, metrics: Any) -> None:
-        values = {}
-        for key, value in metrics.compute().items():
-            if isinstance(value, Mapping):
-                values.update(
-                    {f"{key}_{k}" if not k.startswith(key) else k: v for k, v in value.items()}
-                )
-            else:
-                values[key] = value
-        self.log_dict({k: float(v) for k, v in values.items()}, sync_dist=False)
+        # each metric is reduced across ranks by torchmetrics in compute(); no further sync
+        self.log_dict({k: float(v) for k, v in metrics.compute().items()}, sync_dist=False)
         metrics.reset()
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:

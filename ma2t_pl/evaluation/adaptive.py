@@ -26,11 +26,11 @@ from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.config import AdversaryConfig, PointBudget
 from ma2t_pl.adversary.pgd import pgd_attack
 from ma2t_pl.evaluation.objectives import damage_evaluator
-from ma2t_pl.evaluation.randomness import seeded
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import ImageBudget, clean_images
 from ma2t_pl.evaluation.white_box import DEFAULT_STEPS, check_counts
 from ma2t_pl.injection import EndToEndModel
+from ma2t_pl.randomness import seeded
 
 ADAPTIVE_FEATURE_EPS = 0.2
 ADAPTIVE_ATTACKS: dict[str, str] = {

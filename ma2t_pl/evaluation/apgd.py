@@ -32,7 +32,6 @@ from torch import Tensor
 from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.norms import L2, Linf
 from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
-from ma2t_pl.evaluation.randomness import seeded
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
@@ -47,6 +46,7 @@ from ma2t_pl.evaluation.white_box import (
     check_counts,
     resolve_budget,
 )
+from ma2t_pl.randomness import seeded
 
 MOMENTUM = 0.75
 RHO = 0.75

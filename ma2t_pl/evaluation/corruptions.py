@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ma2t_pl.evaluation.randomness import generator
+from ma2t_pl.randomness import generator
 
 SEVERITIES = (1, 2, 3, 4, 5)
 GAUSSIAN_NOISE = (0.08, 0.12, 0.18, 0.26, 0.38)

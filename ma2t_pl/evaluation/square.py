@@ -21,7 +21,6 @@ from torch import Tensor
 
 from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
-from ma2t_pl.evaluation.randomness import generator
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
@@ -31,6 +30,7 @@ from ma2t_pl.evaluation.threat import (
     clip_to_pixels,
 )
 from ma2t_pl.evaluation.white_box import check_counts, resolve_budget
+from ma2t_pl.randomness import generator
 
 DEFAULT_QUERIES = 100
 """Small for CPU runs; the paper's Square uses 5,000 (AutoAttack standard)."""

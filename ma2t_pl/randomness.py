@@ -1,4 +1,4 @@
-"""Deterministic randomness for the evaluation attacks without touching the global RNG.
+"""Deterministic randomness for attacks (training and evaluation) without touching the global RNG.
 
 The norms of :mod:`ma2t_pl.adversary.norms` and :func:`ma2t_pl.adversary.pgd_attack` draw from
 the global generator; :func:`seeded` saves the CPU generator (and that of the tensors' CUDA

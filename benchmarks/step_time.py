@@ -1,0 +1,205 @@
+"""Time of one training step, clean vs MA2T vs each baseline, on the same batch.
+
+A step is what ``DrivingModule.training_step`` does plus the backward pass and the optimizer
+step: for the adversarial methods the PGD inner loop (``pgd_attack`` under ``attack_mode``), the
+forward on the final noise, the optional clean-loss mix, then ``backward`` and AdamW. The
+settings of each method (points, budgets, steps, clean-loss weight) are read from
+``configs/<method>_<model>.yaml``, so MA2T is K=5 steps on all five points. Each method is timed
+as the median of ``--repeats`` steps after ``--warmup`` steps, starting from the same weights.
+
+``--precision bf16-mixed`` runs every step, inner loop included, under
+``torch.autocast(<device>, dtype=torch.bfloat16)``, and the attack strength (the DWAA-weighted
+objective at the final noise minus the clean objective, measured before any timing with a fixed
+seed) is printed for float32 and for bf16 side by side::
+
+    python benchmarks/step_time.py [--dataroot DIR] [--precision bf16-mixed] [--repeats 5]
+
+Without ``--dataroot`` a 2-scene synthetic dataroot at the default image size is generated in a
+temporary folder; the batch is the first train batch of ``NuScenesDataModule`` (batch 4).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from datamodules.datamodule import NuScenesDataModule
+from datamodules.generate import generate_dataroot
+from datamodules.spec import DEFAULT_IMAGE_SIZE
+from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
+from ma2t_pl.checkpoints import load_model_weights
+from ma2t_pl.injection import EndToEndModel, NoiseInjector
+from ma2t_pl.models import UniADMini, VADMini
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+METHODS = ("clean", "ma2t", "fat", "p1", "p2", "pinf")
+MODELS: dict[str, Callable[[], EndToEndModel]] = {"uniad_mini": UniADMini, "vad_mini": VADMini}
+
+
+def method_settings(method: str, model: str) -> tuple[AdversaryConfig | None, float]:
+    """The adversary and clean-loss weight of ``configs/<method>_<model>.yaml``."""
+    if method == "clean":
+        return None, 0.0
+    path = CONFIGS / f"{method}_{model}.yaml"
+    section = yaml.safe_load(path.read_text())["model"]
+    return AdversaryConfig(**section["adversary"]), float(section.get("clean_loss_weight", 0.0))
+
+
+def weighted(losses: dict[str, torch.Tensor], weights: dict[str, float]) -> torch.Tensor:
+    return sum(weights[name] * losses[name] for name in weights)
+
+
+def autocast(device: torch.device, bf16: bool) -> contextlib.AbstractContextManager:
+    if not bf16:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def train_step(
+    model: EndToEndModel,
+    optimizer: torch.optim.Optimizer,
+    batch: dict[str, Any],
+    adversary: AdversaryConfig | None,
+    clean_weight: float,
+    bf16: bool,
+) -> None:
+    weights = dict.fromkeys(model.module_names, 1.0)
+    device = batch["img"].device
+    optimizer.zero_grad(set_to_none=True)
+    with autocast(device, bf16):
+        if adversary is None:
+            total = weighted(model(batch).losses, weights)
+        else:
+            with attack_mode(model, adversary.bn_mode):
+                attack = pgd_attack(model, batch, adversary, weights)
+            noise = NoiseInjector(set(attack.noise), attack.noise, requires_grad=False)
+            total = weighted(model(batch, noise=noise).losses, weights)
+            if clean_weight > 0:
+                clean = weighted(model(batch).losses, weights)
+                total = (1 - clean_weight) * total + clean_weight * clean
+    total.backward()
+    optimizer.step()
+
+
+def attack_strength(
+    model: EndToEndModel, batch: dict[str, Any], adversary: AdversaryConfig, bf16: bool
+) -> float:
+    """Weighted objective at the attack's final noise minus the clean one (fixed seed)."""
+    weights = dict.fromkeys(model.module_names, 1.0)
+    torch.manual_seed(0)
+    with autocast(batch["img"].device, bf16), attack_mode(model, adversary.bn_mode):
+        attack = pgd_attack(model, batch, adversary, weights)
+        with torch.no_grad():
+            noise = NoiseInjector(set(attack.noise), attack.noise, requires_grad=False)
+            adv = float(weighted(model(batch, noise=noise).losses, weights))
+            clean = float(weighted(model(batch).losses, weights))
+    return adv - clean
+
+
+def median_step_time(step: Callable[[], None], warmup: int, repeats: int) -> float:
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+@contextlib.contextmanager
+def dataroot_or_synthetic(dataroot: Path | None) -> Iterator[tuple[Path, str]]:
+    if dataroot is not None:
+        yield dataroot, "v1.0-trainval"
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        root = generate_dataroot(
+            Path(tmp) / "nuscenes", scenes=2, seed=0, image_size=DEFAULT_IMAGE_SIZE,
+            version="v1.0-mini", workers=1, samples_per_scene=4,
+        )  # fmt: skip
+        yield root, "v1.0-mini"
+
+
+def first_batch(dataroot: Path | None, version: str | None, batch_size: int) -> dict[str, Any]:
+    with (
+        dataroot_or_synthetic(dataroot) as (root, default_version),
+        tempfile.TemporaryDirectory() as cache,
+    ):
+        dm = NuScenesDataModule(
+            str(root), version or default_version, batch_size=batch_size, num_workers=0,
+            cache_dir=cache, val_scenes=1,
+        )  # fmt: skip
+        dm.prepare_data()
+        dm.setup("fit")
+        return next(iter(dm.train_dataloader()))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataroot", type=Path, help="a nuScenes dataroot (default: synthetic)")
+    parser.add_argument("--version", help="table folder (default: v1.0-trainval / v1.0-mini)")
+    parser.add_argument("--model", choices=sorted(MODELS), default="uniad_mini")
+    parser.add_argument("--checkpoint", type=Path, help="model weights to start from")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--precision", choices=("32-true", "bf16-mixed"), default="32-true")
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.warmup < 0:
+        parser.error("--repeats must be >= 1 and --warmup >= 0")
+    methods = ["clean", *[m for m in args.methods if m != "clean"]]
+    bf16 = args.precision == "bf16-mixed"
+    device = torch.device(args.device)
+
+    batch = first_batch(args.dataroot, args.version, args.batch_size)
+    batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+    torch.manual_seed(0)
+    model = MODELS[args.model]().to(device)
+    if args.checkpoint is not None:
+        load_model_weights(model, args.checkpoint)
+    model.train()
+    initial = copy.deepcopy(model.state_dict())
+    print(
+        f"model {args.model}, batch {tuple(batch['img'].shape)}, precision {args.precision}, "
+        f"device {device}, {torch.get_num_threads()} threads, "
+        f"median of {args.repeats} after {args.warmup} warm-up"
+    )
+
+    results: dict[str, float] = {}
+    for method in methods:
+        adversary, clean_weight = method_settings(method, args.model)
+        model.load_state_dict(initial)
+        strength = ""
+        if adversary is not None:
+            fp32 = attack_strength(model, batch, adversary, bf16=False)
+            strength = f"   attack strength fp32 {fp32:+.4f}"
+            if bf16:
+                low = attack_strength(model, batch, adversary, bf16=True)
+                strength += f", bf16 {low:+.4f} ({(low - fp32) / abs(fp32) * 100:+.1f}%)"
+        optimizer = torch.optim.AdamW(model.parameters(), lr=5e-4)
+
+        def step(a=adversary, c=clean_weight, o=optimizer) -> None:
+            train_step(model, o, batch, a, c, bf16)
+
+        results[method] = median_step_time(step, args.warmup, args.repeats)
+        ratio = results[method] / results["clean"]
+        steps = "" if adversary is None else f" (K={adversary.steps}, {len(adversary.points)} pts)"
+        print(
+            f"{method:>6}{steps:<16} {results[method]:8.3f} s  x{ratio:5.2f}{strength}", flush=True
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""Check that every training mode keeps its ranks in step under 2-process CPU (gloo) DDP.
+
+For each mode (``ma2t``: module-wise noise + DWAA, ``pinf``: an image-only baseline,
+``vanilla``: clean) it runs ``ma2t fit`` on the mode's UniAD-mini config, shrunk to a tiny model
+and ``--steps`` optimizer steps (one per epoch: 4 train samples, batch 2 per rank), with ``--trainer.strategy=ddp --trainer.devices=2``. At the end
+of training :class:`CrossRankCheck` gathers, on every rank, the model parameters, the DWAA state
+and the LightningModule's ``loss_weights`` of both ranks and fails the run unless they are
+identical; it also checks that in each epoch the ranks trained on disjoint samples (else
+equality proves nothing) and that the parameters moved. Each rank writes ``<workdir>/<mode>_rank<r>.json``.
+
+Run it as a script (Lightning's ``ddp`` relaunches ``sys.argv``, so every rank runs the same
+sequence of fits)::
+
+    python scripts/ddp_check.py --dataroot DATAROOT --workdir DIR [--modes ma2t pinf vanilla]
+
+Exit status 0 means every mode passed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+import torch.distributed as dist
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(REPO), str(Path(__file__).resolve().parent)]
+
+from callbacks.dwaa import DWAA  # noqa: E402
+from ma2t_pl.cli import main  # noqa: E402
+
+MODES = ("ma2t", "pinf", "vanilla")
+TINY_MODEL = "{dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}"
+
+
+def overrides(mode: str, workdir: Path, interval: int) -> str:
+    """Second config: no logger or validation, a tiny model, DWAA (ma2t) and the rank check."""
+    dwaa = (
+        f"    - class_path: callbacks.DWAA\n      init_args: {{interval: {interval}}}\n"
+        if mode == "ma2t"
+        else ""
+    )
+    return f"""
+trainer:
+  logger: false
+  enable_progress_bar: false
+  enable_model_summary: false
+  limit_val_batches: 0
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {{dirpath: {workdir / mode / "checkpoints"}, monitor: null, save_top_k: 0}}
+{dwaa}    - class_path: ddp_check.CrossRankCheck
+      init_args: {{out: {workdir / mode}}}
+model:
+  init_checkpoint: null
+  warmup_steps: 1
+  model:
+    class_path: ma2t_pl.models.UniADMini
+    init_args: {TINY_MODEL}
+"""
+
+
+class CrossRankCheck(pl.Callback):
+    """Fails the fit unless all ranks end with the same parameters and DWAA state."""
+
+    def __init__(self, out: str) -> None:
+        self.out = Path(out)
+        self.tokens: list[str] = []
+        self.start: torch.Tensor | None = None
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.start = _flat_params(pl_module)
+
+    def on_train_batch_start(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any, batch_idx: int
+    ) -> None:
+        self.tokens.extend(f"{trainer.current_epoch}/{t}" for t in batch["sample_token"])
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not dist.is_initialized() or dist.get_world_size() != 2:
+            raise RuntimeError("ddp_check: expected a 2-process process group")
+        dwaa = [c for c in trainer.callbacks if isinstance(c, DWAA)]
+        mine = {
+            "params": _flat_params(pl_module),
+            "dwaa": _synced_dwaa_state(dwaa[0]) if dwaa else None,
+            "loss_weights": dict(pl_module.loss_weights),
+            "global_step": trainer.global_step,
+            "tokens": sorted(self.tokens),
+        }
+        gathered: list[Any] = [None, None]
+        dist.all_gather_object(gathered, mine)
+        a, b = gathered
+        report = {
+            "rank": trainer.global_rank,
+            "world_size": trainer.world_size,
+            "global_step": trainer.global_step,
+            "params_equal": bool(torch.equal(a["params"], b["params"])),
+            "params_moved": bool(not torch.equal(self.start, mine["params"])),
+            "dwaa_equal": a["dwaa"] == b["dwaa"],
+            "loss_weights_equal": a["loss_weights"] == b["loss_weights"],
+            "dwaa_updates": mine["dwaa"]["updates"] if mine["dwaa"] else None,
+            "loss_weights": mine["loss_weights"],
+            "steps_equal": a["global_step"] == b["global_step"],
+            "disjoint_samples": not set(a["tokens"]) & set(b["tokens"]),
+            "samples": len(mine["tokens"]),
+        }
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out.parent / f"{self.out.name}_rank{trainer.global_rank}.json"
+        path.write_text(json.dumps(report, indent=1))
+        failed = [k for k, v in report.items() if v is False]
+        if failed:
+            raise RuntimeError(f"ddp_check rank {trainer.global_rank}: {failed} ({report})")
+
+
+def _synced_dwaa_state(dwaa: DWAA) -> dict[str, Any]:
+    """The DWAA state all ranks share: the open window's sums and counts are rank-local until
+    the window closes (then summed over ranks), so they are left out."""
+    local = ("sums", "counts", "nonfinite")
+    return {k: v for k, v in dwaa.state_dict().items() if k not in local}
+
+
+def _flat_params(pl_module: pl.LightningModule) -> torch.Tensor:
+    return torch.cat([p.detach().flatten().cpu() for p in pl_module.parameters()])
+
+
+def fit(mode: str, args: argparse.Namespace) -> None:
+    workdir = args.workdir.resolve()
+    config = workdir / f"{mode}_overrides.yaml"
+    # Every rank writes the same text; the rename keeps a reader from seeing half a file.
+    workdir.mkdir(parents=True, exist_ok=True)
+    tmp = config.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(overrides(mode, workdir, args.interval))
+    tmp.replace(config)
+    adversary = [] if mode == "vanilla" else [f"--model.adversary.steps={args.pgd_steps}"]
+    main(
+        [
+            "fit",
+            f"--config={REPO / 'configs' / f'{mode}_uniad_mini.yaml'}",
+            f"--config={config}",
+            *adversary,
+            f"--data.dataroot={args.dataroot}",
+            "--data.version=v1.0-mini",
+            "--data.val_scenes=1",
+            "--data.batch_size=2",
+            "--data.num_workers=0",
+            f"--data.cache_dir={workdir / 'cache'}",
+            f"--trainer.max_steps={args.steps}",
+            f"--trainer.default_root_dir={workdir / mode}",
+            "--trainer.accelerator=cpu",
+            "--trainer.strategy=ddp",
+            "--trainer.devices=2",
+            "--trainer.max_epochs=-1",
+        ]
+    )
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataroot", type=Path, required=True, help="a v1.0-mini dataroot")
+    parser.add_argument("--workdir", type=Path, required=True, help="folder for outputs")
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    parser.add_argument("--steps", type=int, default=6, help="optimizer steps per mode")
+    parser.add_argument("--interval", type=int, default=2, help="DWAA interval (ma2t)")
+    parser.add_argument("--pgd-steps", type=int, default=1, help="attack steps per batch")
+    return parser.parse_args(argv)
+
+
+if __name__ == "__main__":
+    arguments = parse(sys.argv[1:])
+    for name in arguments.modes:
+        fit(name, arguments)
