@@ -1,3 +1,3 @@
-from ma2t_pl.cli import main
+from ma2t_pl.cli import console_main
 
-main()
+raise SystemExit(console_main())

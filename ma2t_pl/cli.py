@@ -114,7 +114,24 @@ def baselines_main(args: list[str]) -> dict[str, float]:
     return report
 
 
-COMMANDS = {"data": data_main, "baselines": baselines_main}
+def evaluate_main(args: list[str]) -> dict[str, Any]:
+    from ma2t_pl.evaluation.cli import evaluate_main as run
+
+    return run(args)
+
+
+def report_main(args: list[str]) -> list[Path]:
+    from ma2t_pl.evaluation.cli import report_main as run
+
+    return run(args)
+
+
+COMMANDS = {
+    "data": data_main,
+    "baselines": baselines_main,
+    "evaluate": evaluate_main,
+    "report": report_main,
+}
 
 
 def main(args: list[str] | None = None) -> Any:
@@ -127,5 +144,11 @@ def main(args: list[str] | None = None) -> Any:
     raise SystemExit(f"ma2t: unknown command {args[0]!r}; choose one of: {known}")
 
 
-if __name__ == "__main__":
+def console_main() -> int:
+    """The ``ma2t`` console script: ``main`` returns objects for Python callers, the shell gets 0."""
     main()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(console_main())

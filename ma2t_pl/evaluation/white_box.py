@@ -25,7 +25,6 @@ from torch import Tensor
 from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.norms import Norm, per_sample_norm
 from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
-from ma2t_pl.evaluation.randomness import seeded
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
@@ -34,6 +33,7 @@ from ma2t_pl.evaluation.threat import (
     clean_images,
     clip_to_pixels,
 )
+from ma2t_pl.randomness import seeded
 
 DEFAULT_STEPS = 5
 DEFAULT_RESTARTS = 5
@@ -190,12 +190,25 @@ def pgd(
     weights: Mapping[str, float] | None = None,
     seed: int = 0,
 ) -> AttackOutput:
-    """PGD (Madry et al. 2018) in the budget's norm, step ``eps / steps``, random starts."""
+    """PGD (Madry et al. 2018) in the budget's norm, step ``eps / steps``.
+
+    The first restart starts at the clean image, the others at random points: with the paper's
+    step ``eps / steps`` a random start cannot reach the corners of the ball that FGSM's one
+    full step reaches, so without a clean start PGD could do less damage than FGSM.
+    """
     img = clean_images(dict(batch))
     budget = resolve_budget(budget, img, None)
     norm = budget.make_norm(budget.eps / steps)
     return _run(
-        model, batch, objective, weights, norm=norm, steps=steps, restarts=restarts, seed=seed
+        model,
+        batch,
+        objective,
+        weights,
+        norm=norm,
+        steps=steps,
+        restarts=restarts,
+        seed=seed,
+        first_from_clean=True,
     )
 
 

@@ -32,6 +32,8 @@ EXPECTED = {
     "map_vectors": (torch.float32, (B, V, spec.MAP_VECTOR_POINTS, 2)),
     "map_vector_labels": (torch.int64, (B, V)),
     "occ_future": (torch.float32, (B, spec.OCC_FRAMES, HB, WB)),
+    "occ_mask": (torch.float32, (B, spec.OCC_FRAMES)),
+    "lidar2global": (torch.float32, (B, 4, 4)),
     "scene_index": (torch.int64, (B,)),
     "frame_index": (torch.int64, (B,)),
     "timestamp": (torch.int64, (B,)),

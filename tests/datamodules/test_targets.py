@@ -135,3 +135,16 @@ def test_box_velocity_matches_devkit_rule():
     np.testing.assert_allclose(targets.box_velocity(None, (p(1), 0.5), (p(3), 1.0)), [4, 0, 0])
     assert np.isnan(targets.box_velocity(None, (p(1), 0.5), None)).all()
     assert np.isnan(targets.box_velocity((p(0), 0.0), (p(1), 2.0), None)).all()  # gap > 1.5 s
+
+
+def test_occupancy_mask_marks_frames_past_the_scene_end(tables):
+    # 8 frames: from frame 6 only frames 6 and 7 exist (current + 1 future), from 3 all five.
+    np.testing.assert_array_equal(
+        scene_targets(tables, "scene-0001", 6)["occ_mask"], [1, 1, 0, 0, 0]
+    )
+    np.testing.assert_array_equal(scene_targets(tables, "scene-0001", 3)["occ_mask"], [1] * 5)
+
+
+def test_lidar2global_is_the_sample_pose(tables):
+    t = scene_targets(tables, "scene-0001", 2)
+    np.testing.assert_allclose(t["lidar2global"], tables.scene_inputs(0).lidar2global[2], atol=1e-4)

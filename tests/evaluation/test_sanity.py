@@ -1,0 +1,79 @@
+"""Sanity checks pass on a working attack and flag a broken attack or a gradient-free model."""
+
+from __future__ import annotations
+
+from ma2t_pl.evaluation.attacks import ATTACKS
+from ma2t_pl.evaluation.sanity import (
+    UNBOUNDED_FACTOR,
+    batch_checks,
+    budget_check,
+    comparison_checks,
+    input_gradient_check,
+    transfer_checks,
+    unbounded_check,
+)
+from ma2t_pl.evaluation.threat import AttackOutput
+
+
+def no_noise_attack(model, batch, budget=None, **kwargs) -> AttackOutput:
+    """A broken attack: returns the clean images whatever the budget."""
+    honest = ATTACKS["fgsm"](model, batch)
+    clean = honest.clean_damage
+    return AttackOutput(batch["img"].clone(), clean, clean, honest.plan_l2 * 0, "total", 0)
+
+
+def by_name(checks):
+    return {c.name: c for c in checks}
+
+
+def test_batch_checks_pass_on_a_working_attack(analytic_model, analytic_batch):
+    checks = by_name(batch_checks(analytic_model, analytic_batch, steps=3, restarts=1))
+    assert set(checks) == {
+        "input_gradient", "budget", "steps", "pgd_vs_fgsm", "pgd_vs_random", "unbounded",
+    }  # fmt: skip
+    fine = {k: c for k, c in checks.items() if k != "pgd_vs_fgsm"}
+    assert all(c.passed for c in fine.values()), [c.detail for c in fine.values()]
+    budget = checks["budget"].values
+    assert budget["damage"][-1] > budget["clean_damage"]
+    unbounded = checks["unbounded"].values
+    assert unbounded["attacked"] >= UNBOUNDED_FACTOR * unbounded["clean"]
+
+
+def test_pgd_weaker_than_fgsm_is_flagged(analytic_model, analytic_batch):
+    """The analytic objective is nearly linear in the pixels: FGSM's single full step reaches the
+    l-inf vertex, while 3 PGD steps of eps / 3 from a random start cannot get there."""
+    (vs_fgsm, vs_random) = comparison_checks(analytic_model, analytic_batch, steps=3)
+    assert vs_fgsm.values["pgd"] < vs_fgsm.values["other"]
+    assert not vs_fgsm.passed and "less than that of FGSM" in vs_fgsm.detail
+    assert vs_random.passed
+
+
+def test_an_attack_that_returns_no_noise_is_flagged(analytic_model, analytic_batch):
+    budget = budget_check(analytic_model, analytic_batch, no_noise_attack)
+    assert not budget.passed and "does no damage" in budget.detail
+    unbounded = unbounded_check(analytic_model, analytic_batch, no_noise_attack)
+    assert not unbounded.passed
+
+
+def test_a_model_without_input_gradient_is_flagged(analytic_model, analytic_batch):
+    analytic_model.a.zero_()
+    analytic_model.v.zero_()  # outputs no longer depend on the images
+    check = input_gradient_check(analytic_model, analytic_batch)
+    assert not check.passed
+    assert check.values["grad_l2_per_sample"] == [0.0, 0.0, 0.0]
+
+
+def _entry(kind: str, value: float) -> dict:
+    return {"kind": kind, "metrics": {"plan_l2_at_avg": value}}
+
+
+def test_transfer_stronger_than_white_box_is_flagged():
+    def models(black: float) -> dict:
+        transfer = {"attacks": {"fgsm": _entry("transfer", black)}, "strongest": "fgsm"}
+        attacks = {"clean": _entry("clean", 9.0), "pgd_linf": _entry("image", 2.0)}
+        return {"ma2t": {"attacks": attacks, "transfer": {"vanilla": transfer}}}
+
+    (weaker,) = transfer_checks(models(1.5))
+    assert weaker.passed and weaker.name == "transfer:vanilla->ma2t"
+    (stronger,) = transfer_checks(models(2.5))  # clean 9.0 is no white-box attack
+    assert not stronger.passed and "more than" in stronger.detail
