@@ -12,7 +12,7 @@ from ma2t_pl.evaluation.sanity import (
     transfer_checks,
     unbounded_check,
 )
-from ma2t_pl.evaluation.threat import AttackOutput
+from ma2t_pl.evaluation.threat import AttackOutput, ImageBudget
 
 
 def no_noise_attack(model, batch, budget=None, **kwargs) -> AttackOutput:
@@ -40,9 +40,14 @@ def test_batch_checks_pass_on_a_working_attack(analytic_model, analytic_batch):
 
 
 def test_pgd_weaker_than_fgsm_is_flagged(analytic_model, analytic_batch):
-    """The analytic objective is nearly linear in the pixels: FGSM's single full step reaches the
-    l-inf vertex, while 3 PGD steps of eps / 3 from a random start cannot get there."""
-    (vs_fgsm, vs_random) = comparison_checks(analytic_model, analytic_batch, steps=3)
+    """A broken PGD that uses a quarter of the budget cannot match FGSM's full step on the nearly
+    linear analytic objective; the check must say so."""
+    eps = ImageBudget.default("linf", analytic_batch["img"]).eps
+
+    def weak_pgd(model, batch, **kwargs):
+        return ATTACKS["pgd_linf"](model, batch, ImageBudget("linf", eps / 4), **kwargs)
+
+    (vs_fgsm, vs_random) = comparison_checks(analytic_model, analytic_batch, pgd=weak_pgd, steps=3)
     assert vs_fgsm.values["pgd"] < vs_fgsm.values["other"]
     assert not vs_fgsm.passed and "less than that of FGSM" in vs_fgsm.detail
     assert vs_random.passed
