@@ -50,6 +50,7 @@ trainer:
       init_args:
         interval: 2
     - class_path: tests.test_resume.RecordStart
+    - class_path: tests.test_resume.HangForTheKill
 model:
   init_checkpoint: null
   warmup_steps: 1
@@ -57,6 +58,19 @@ model:
     class_path: ma2t_pl.models.UniADMini
     init_args: {{dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}}
 """
+
+
+HANG_ENV = "MA2T_TEST_HANG_AT_STEP"
+
+
+class HangForTheKill(pl.Callback):
+    """In the run to be killed (``HANG_ENV`` set), stop before the batch after the checkpointed
+    step and wait for SIGKILL, so the kill lands mid-epoch however fast the machine is."""
+
+    def on_train_batch_start(self, trainer: pl.Trainer, *args: Any) -> None:
+        hang_at = os.environ.get(HANG_ENV)
+        if hang_at is not None and trainer.global_step == int(hang_at):
+            time.sleep(3600)
 
 
 class RecordStart(pl.Callback):
@@ -104,6 +118,7 @@ def kill_after_checkpoint(args: list[str], run: Path, timeout: float = 240.0) ->
     env = {
         **os.environ,
         "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")]),
+        HANG_ENV: str(KILL_AFTER_STEP),
     }
     code = "import sys; from ma2t_pl.cli import main; main(sys.argv[1:])"
     proc = subprocess.Popen(

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from datamodules.spec import COMMAND_NAMES, BEVGrid
+from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, BEVGrid
 
 
 def standardise(x: Tensor) -> Tensor:
@@ -199,9 +199,17 @@ class MotionDecoder(nn.Module):
         self.head = TrajectoryHead(dim, modes, steps)
 
     def forward(
-        self, agents: Tensor, centres: Tensor, contexts: list[Tensor]
+        self,
+        agents: Tensor,
+        centres: Tensor,
+        contexts: list[Tensor],
+        velocities: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """``(mode queries [B, A, M, D], trajectories [B, A, M, T, 2], scores [B, A, M])``."""
+        """``(mode queries [B, A, M, D], trajectories [B, A, M, T, 2], scores [B, A, M])``.
+
+        With ``velocities [B, A, 2]`` (m/s, detached) the modes are residuals on the
+        constant-velocity extrapolation from the centre instead of on the centre itself.
+        """
 
         if len(contexts) != len(self.context_attn):
             raise ValueError(
@@ -212,7 +220,28 @@ class MotionDecoder(nn.Module):
         for block, context in zip(self.context_attn, contexts, strict=True):
             x = block(x, context)
         modes, offsets, scores = self.head(x)
-        return modes, centres[:, :, None, None] + offsets, scores
+        base = centres[:, :, None, None]
+        if velocities is not None:
+            steps = offsets.shape[-2]
+            t = torch.arange(1, steps + 1, dtype=offsets.dtype, device=offsets.device) / KEYFRAME_HZ
+            base = base + velocities.detach()[:, :, None, None] * t[:, None]
+        return modes, base + offsets, scores
+
+
+def kinematic_prior(ego_status: Tensor, steps: int) -> Tensor:
+    """Ego waypoints ``[B, steps, 2]`` at constant speed and yaw rate, lidar frame (+y ahead).
+
+    ``ego_status [B, 4]`` is (speed, accel_long, accel_lat, yaw_rate); each 1/KEYFRAME_HZ step
+    moves ``speed * dt`` along the heading at the step's midpoint (positive yaw rate turns left,
+    toward -x).
+    """
+
+    dt = 1.0 / KEYFRAME_HZ
+    speed, yaw_rate = ego_status[:, 0:1], ego_status[:, 3:4]
+    k = torch.arange(steps, dtype=ego_status.dtype, device=ego_status.device) + 0.5
+    heading = torch.pi / 2 + yaw_rate * k * dt  # [B, T]
+    step = torch.stack([heading.cos(), heading.sin()], dim=-1) * (speed * dt).unsqueeze(-1)
+    return step.cumsum(dim=1)
 
 
 def checked_command(command: Tensor) -> Tensor:

@@ -198,13 +198,18 @@ def has_targets(batch: Mapping[str, Any], keys: tuple[str, ...], model: str) -> 
 
 
 def detection_set_loss(
-    logits: Tensor, code: Tensor, gt_boxes: Tensor, gt_labels: Tensor, matches: list[Match]
+    logits: Tensor,
+    code: Tensor,
+    gt_boxes: Tensor,
+    gt_labels: Tensor,
+    matches: list[Match],
+    code_weights: tuple[float, ...] = BOX_CODE_WEIGHTS,
 ) -> Tensor:
     """Class CE over all queries plus box-code L1 on matched ones (DETR3D weights 2 / 0.25)."""
 
     cls = set_classification_loss(logits, matches, gt_labels)
     pred, gt = gather_matched(code, encode_boxes(gt_boxes), matches)
-    return 2.0 * cls + 0.25 * weighted_l1_loss(pred, gt, BOX_CODE_WEIGHTS)
+    return 2.0 * cls + 0.25 * weighted_l1_loss(pred, gt, code_weights)
 
 
 def plan_collision_loss(traj: Tensor, batch: Mapping[str, Any]) -> Tensor:

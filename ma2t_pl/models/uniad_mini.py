@@ -25,15 +25,21 @@ from datamodules.spec import (
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
 from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder
+from ma2t_pl.models.heatmap import (
+    HeatmapQueries,
+    PeakBoxHead,
+    centre_heatmap_targets,
+    focal_heatmap_loss,
+)
 from ma2t_pl.models.layers import (
     CrossAttention,
     DenseHead,
-    DetectionHead,
     MotionDecoder,
     QueryDecoder,
     bev_tokens,
     checked_command,
-    detection_outputs,
+    decode_boxes,
+    kinematic_prior,
     mlp,
     standardise,
 )
@@ -46,6 +52,9 @@ from ma2t_pl.models.losses import (
     wta_trajectory_loss,
 )
 from ma2t_pl.models.matching import match_detections
+
+# Box-code L1 weights: DETR3D's, but velocity at full weight since Motion extrapolates it.
+VELOCITY_BOX_CODE_WEIGHTS: tuple[float, ...] = (1.0,) * 10
 
 UNIAD_TARGET_KEYS: tuple[str, ...] = (
     "gt_boxes",
@@ -64,19 +73,23 @@ UNIAD_TARGET_KEYS: tuple[str, ...] = (
 class UniADMini(EndToEndModel):
     """Query-based track, BEV map, motion, occupancy and planning on geometric BEV features.
 
-    * Track: ``num_queries`` detection queries plus one ego ("sdc") query decoded against BEV
-      tokens; class logits over DETECTION_CLASSES + no-object, boxes with velocity; Hungarian
-      matched CE + L1. Identities across frames are left to the tracker in the metrics.
+    * Track: a per-class BEV centre heatmap (Gaussian targets, focal loss) whose top
+      ``num_queries`` peaks seed the detection queries (TransFusion); they and one ego ("sdc")
+      query are refined against BEV tokens; class logits over DETECTION_CLASSES + no-object and
+      boxes (centre as an offset from the peak, with velocity), Hungarian matched CE + L1. The
+      reported score and class are the peak's. Identities across frames are left to the tracker.
     * Map: a dense BEV segmentation head (dice + BCE over MAP_CLASSES) and ``num_map_queries``
       lane queries attending to BEV; the lane queries learn through the motion and plan losses.
     * Motion: agent and ego queries attend to each other, the lane queries and BEV; 6 modes x 12
-      steps (cumulative offsets from the detected centre) with mode scores; winner-takes-all on
+      steps (cumulative offsets on the constant-velocity extrapolation of the detected centre
+      and velocity; the ego at its current speed) with mode scores; winner-takes-all on
       GT-matched queries and on the ego query against the ego's future.
     * Occ: BEV cells of each future frame attend to the agents' motion queries (max over modes);
       dice + BCE against ``occ_future``.
     * Plan: the ego motion queries with the command embedding (max over modes) plus an ego-status
-      embedding attend to the agents' motion queries and BEV; 6 cumulative waypoints; masked L2
-      plus UniAD's three-margin collision term.
+      embedding attend to the agents' motion queries and BEV (``plan_layers`` rounds); 6
+      cumulative waypoint offsets on the constant speed / yaw-rate rollout of ``ego_status``;
+      masked L2 plus UniAD's three-margin collision term.
 
     Every interface tensor is standardised (LayerNorm without affine: zero mean, unit variance per
     token) right before its injection point, so a feature noise budget such as linf 0.1 is the
@@ -102,6 +115,7 @@ class UniADMini(EndToEndModel):
         num_map_queries: int = 16,
         modes: int = 6,
         heights: tuple[float, ...] = DEFAULT_HEIGHTS,
+        plan_layers: int = 2,
     ) -> None:
         super().__init__()
         self.grid = grid
@@ -109,9 +123,10 @@ class UniADMini(EndToEndModel):
         self.backbone = ImageBackbone(dim)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
         # track
-        self.track_decoder = QueryDecoder(num_queries, dim, layers=2)
+        classes = len(DETECTION_CLASSES)
+        self.track = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), layers=2)
         self.sdc_query = nn.Parameter(torch.randn(1, 1, dim) * 0.1)
-        self.det_head = DetectionHead(num_queries, dim, len(DETECTION_CLASSES), grid)
+        self.det_head = PeakBoxHead(dim, classes)
         # map
         self.map_seg_head = DenseHead(dim, len(MAP_CLASSES), grid.shape)
         self.map_decoder = QueryDecoder(num_map_queries, dim, layers=1)
@@ -127,8 +142,8 @@ class UniADMini(EndToEndModel):
         self.ego_status_embed = mlp(len(EGO_STATUS_FIELDS), dim, dim)
         self.plan_ego = mlp(2 * dim, dim, dim)
         self.plan_agent = mlp(dim, dim, dim)
-        self.plan_agent_attn = CrossAttention(dim)
-        self.plan_bev_attn = CrossAttention(dim)
+        self.plan_agent_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
+        self.plan_bev_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
         self.plan_head = mlp(dim, dim, PLAN_STEPS * 2)
 
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
@@ -139,9 +154,11 @@ class UniADMini(EndToEndModel):
         out: dict[str, Any] = {}
 
         # track: agent queries + the ego query, decoded together
-        track_q = self.track_decoder(tokens, self.sdc_query.expand(b, -1, -1))
-        logits, code = self.det_head(track_q[:, :q])
-        out.update(detection_outputs(logits, code))
+        heat, track_q, peak_xy, scores, labels = self.track(
+            bev, tokens, self.sdc_query.expand(b, -1, -1)
+        )
+        logits, code = self.det_head(track_q[:, :q], peak_xy)
+        out.update(det_boxes=decode_boxes(code), det_scores=scores, det_labels=labels)
 
         # map
         out["map_seg"] = self.map_seg_head(bev)
@@ -150,8 +167,11 @@ class UniADMini(EndToEndModel):
         # motion: the ego query sits at the lidar origin
         agents = self.inject("track_motion", standardise(track_q))
         lanes = self.inject("map_motion", standardise(lanes))
+        speed = batch["ego_status"][:, :1].to(code.dtype)
         centres = torch.cat([code[..., :2], code.new_zeros(b, 1, 2)], dim=1)
-        mode_q, trajs, mode_scores = self.motion(agents, centres, [lanes, tokens])
+        ego_vel = torch.cat([torch.zeros_like(speed), speed], dim=-1).unsqueeze(1)
+        velocities = torch.cat([code[..., 8:10], ego_vel], dim=1)
+        mode_q, trajs, mode_scores = self.motion(agents, centres, [lanes, tokens], velocities)
         out["motion_trajs"] = trajs[:, :q]
         out["motion_scores"] = mode_scores[:, :q]
 
@@ -172,30 +192,52 @@ class UniADMini(EndToEndModel):
         )
         ego = self.plan_ego(torch.cat([ego_modes, cmd], dim=-1)).amax(dim=1)
         ego = (ego + self.ego_status_embed(batch["ego_status"])).unsqueeze(1)
-        ego = self.plan_agent_attn(ego, self.plan_agent(ctx[:, :q]).amax(dim=2))
-        ego = self.plan_bev_attn(ego, tokens)
-        out["plan_traj"] = self.plan_head(ego.squeeze(1)).view(b, PLAN_STEPS, 2).cumsum(dim=1)
+        agent_ctx = self.plan_agent(ctx[:, :q]).amax(dim=2)
+        for agent_attn, bev_attn in zip(self.plan_agent_attn, self.plan_bev_attn, strict=True):
+            ego = bev_attn(agent_attn(ego, agent_ctx), tokens)
+        residual = self.plan_head(ego.squeeze(1)).view(b, PLAN_STEPS, 2).cumsum(dim=1)
+        out["plan_traj"] = kinematic_prior(batch["ego_status"], PLAN_STEPS) + residual
 
         losses: dict[str, Tensor] = {}
         if has_targets(batch, UNIAD_TARGET_KEYS, type(self).__name__):
-            losses = self.losses(batch, out, logits, code, trajs, mode_scores)
+            losses = self.losses(batch, out, heat, logits, code, trajs, mode_scores)
         return ModelOutput(out, losses)
 
     def losses(
         self,
         batch: Mapping[str, Any],
         out: dict[str, Any],
+        heat: Tensor,
         logits: Tensor,
         code: Tensor,
         trajs: Tensor,
         mode_scores: Tensor,
     ) -> dict[str, Tensor]:
-        """One unweighted loss per module; ``trajs``/``mode_scores`` include the ego row."""
+        """One unweighted loss per module; ``trajs``/``mode_scores`` include the ego row.
+
+        Track is the matched set loss of the queries plus the focal loss of the heatmap.
+        """
 
         matches = match_detections(
             logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
         )
-        track = detection_set_loss(logits, code, batch["gt_boxes"], batch["gt_labels"], matches)
+        track = detection_set_loss(
+            logits,
+            code,
+            batch["gt_boxes"],
+            batch["gt_labels"],
+            matches,
+            VELOCITY_BOX_CODE_WEIGHTS,
+        )
+        heat_gt = centre_heatmap_targets(
+            batch["gt_boxes"],
+            batch["gt_labels"],
+            batch["agent_mask"],
+            self.grid,
+            tuple(heat.shape[-2:]),
+            heat.shape[1],
+        )
+        track = track + focal_heatmap_loss(heat, heat_gt)
 
         # motion rows: matched agents, then the ego query against the ego's (shorter) future
         q = self.num_queries

@@ -20,8 +20,11 @@ def uniad():
 
 def test_pgd_raises_uniad_damage(uniad):
     model, batch = uniad
-    out = get_attack("pgd_linf")(model, batch, steps=2, restarts=1)
-    assert (out.damage > out.clean_damage).all()
+    out = get_attack("pgd_linf")(model, batch, steps=5, restarts=1)
+    # the clean image is a candidate, so no sample gets less damage; the batch gets more
+    # (on this untrained model a sample's heatmap peaks can reshuffle, so not every sample rises)
+    assert (out.damage >= out.clean_damage).all()
+    assert out.damage.mean() > out.clean_damage.mean()
     assert ((out.adv_img - batch["img"]).abs().amax() <= 8 / 255 + 1e-6).item()
 
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from datamodules.spec import OCC_FRAMES
+from ma2t_pl.models.layers import kinematic_prior
 from ma2t_pl.models.uniad_mini import UniADMini
 from tests.fake_batch import make_batch
 from tests.models.model_checks import (
@@ -30,15 +33,16 @@ def test_outputs_follow_the_contract(model: UniADMini) -> None:
     assert tuple(out["occ_logits"].shape) == (2, OCC_FRAMES, 64, 64)
 
 
-def test_motion_trajectories_are_offsets_from_the_detected_centre() -> None:
+def test_motion_trajectories_are_offsets_on_constant_velocity() -> None:
     model = small_model("uniad_mini")
     last = model.motion.head.traj[-1]
     with torch.no_grad():
         last.weight.zero_()
-        last.bias.fill_(0.5)  # every step moves (0.5, 0.5): cumulative offsets 0.5 t
+        last.bias.fill_(0.5)  # every step moves (0.5, 0.5): cumulative offsets 0.5 k
     out = model(make_batch(1)).outputs
-    steps = torch.arange(1.0, 13.0)[:, None] * 0.5
-    expected = out["det_boxes"][:, :, None, None, :2] + steps
+    k = torch.arange(1.0, 13.0)[:, None]  # step k is k * 0.5 s ahead
+    boxes = out["det_boxes"][:, :, None, None]
+    expected = boxes[..., :2] + boxes[..., 7:9] * (k * 0.5) + k * 0.5
     torch.testing.assert_close(out["motion_trajs"], expected.expand_as(out["motion_trajs"]))
 
 
@@ -72,4 +76,26 @@ def test_command_changes_the_plan(model: UniADMini) -> None:
 
 
 def test_losses_decrease_when_overfitting_one_batch() -> None:
-    check_overfits_one_batch("uniad_mini")
+    # The queries sit at heatmap peaks: Motion can only fit once the heatmap has found the agents
+    # (about 80 steps on one batch), so this runs longer than VAD-mini's check.
+    check_overfits_one_batch("uniad_mini", steps=120)
+
+
+def test_kinematic_prior_goes_straight_ahead_and_turns_left_with_positive_yaw_rate() -> None:
+    status = torch.tensor([[2.0, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, math.pi / 2]])
+    prior = kinematic_prior(status, 2)
+    torch.testing.assert_close(prior[0], torch.tensor([[0.0, 1.0], [0.0, 2.0]]))
+    # 1 m per 0.5 s step along the midpoint heading: 90 deg + 22.5 deg, then + 67.5 deg
+    first = torch.tensor([-math.sin(math.pi / 8), math.cos(math.pi / 8)])
+    second = torch.tensor([-math.sin(3 * math.pi / 8), math.cos(3 * math.pi / 8)])
+    torch.testing.assert_close(prior[1], torch.stack([first, first + second]))
+
+
+def test_plan_is_the_kinematic_prior_plus_the_residual() -> None:
+    model = small_model("uniad_mini")
+    with torch.no_grad():
+        model.plan_head[-1].weight.zero_()
+        model.plan_head[-1].bias.zero_()
+    batch = make_batch(2)
+    out = model(batch).outputs
+    torch.testing.assert_close(out["plan_traj"], kinematic_prior(batch["ego_status"], 6))

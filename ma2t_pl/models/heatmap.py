@@ -1,0 +1,141 @@
+"""Centre-heatmap proposals for query-based detection (CenterPoint targets, TransFusion queries).
+
+A dense per-class BEV heatmap learns fast (Gaussian targets, CenterNet focal loss); its top-K
+peaks seed the detection queries with the BEV feature at the peak and the peak's position, and
+boxes are regressed as offsets from the peak cell. The queries stay queries: they are refined by
+attention and carry on into Motion/Occ/Plan like learned ones would.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from datamodules.spec import BEVGrid
+from ma2t_pl.models.bev import bev_cell_centres
+from ma2t_pl.models.layers import CrossAttention, SelfAttention, grid_to_unit, mlp
+
+# Initial heatmap probability (CenterPoint's bias init -2.19): the loss starts balanced.
+HEATMAP_PRIOR = 0.1
+
+
+def centre_heatmap_targets(
+    gt_boxes: Tensor,
+    gt_labels: Tensor,
+    agent_mask: Tensor,
+    grid: BEVGrid,
+    size: tuple[int, int],
+    num_classes: int,
+    sigma: float = 1.0,
+) -> Tensor:
+    """``[B, K, R, C]`` heatmaps: a Gaussian (``sigma`` cells) around each agent's centre cell.
+
+    The Gaussian is centred on the cell that contains the box centre, so that cell is exactly 1
+    (the focal loss's positive); agents outside the grid leave no mark.
+    """
+
+    rows, cols = size
+    cell = gt_boxes.new_tensor([(grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows])
+    lo = gt_boxes.new_tensor([grid.x_min, grid.y_min])
+    ij = ((gt_boxes[..., :2] - lo) / cell).floor()  # [B, A, 2] as (col, row)
+    inside = agent_mask & (ij >= 0).all(-1) & (ij[..., 0] < cols) & (ij[..., 1] < rows)
+    centre = lo + (ij + 0.5) * cell
+    cells = bev_cell_centres(grid, size).to(gt_boxes)  # [R, C, 2]
+    d2 = (((cells - centre[:, :, None, None]) / cell) ** 2).sum(-1)  # [B, A, R, C]
+    gauss = torch.exp(-d2 / (2 * sigma**2)) * inside[..., None, None].to(gt_boxes.dtype)
+    onehot = F.one_hot(gt_labels.clamp(min=0), num_classes).to(gt_boxes.dtype)  # [B, A, K]
+    return (gauss.unsqueeze(2) * onehot[..., None, None]).amax(dim=1)
+
+
+def focal_heatmap_loss(
+    logits: Tensor, target: Tensor, alpha: float = 2.0, beta: float = 4.0
+) -> Tensor:
+    """CenterNet's penalty-reduced focal loss, normalised by the number of peaks (at least 1)."""
+
+    prob = logits.sigmoid().clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1).to(logits.dtype)
+    pos_term = -F.logsigmoid(logits) * (1 - prob) ** alpha * pos
+    neg_term = -F.logsigmoid(-logits) * prob**alpha * (1 - target) ** beta * (1 - pos)
+    return (pos_term.sum() + neg_term.sum()) / pos.sum().clamp(min=1.0)
+
+
+def heatmap_peaks(logits: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Top-``k`` local maxima (3x3) of the class-max heatmap: ``(scores, labels, flat cell index)``.
+
+    ``logits [B, K, R, C]``; each ``[B, k]``. Scores are probabilities; a cell gives one peak.
+    """
+
+    b, _, rows, cols = logits.shape
+    if k > rows * cols:
+        raise ValueError(f"heatmap_peaks: {k} queries but only {rows * cols} BEV cells")
+    prob, labels = logits.detach().sigmoid().max(dim=1)  # [B, R, C]
+    is_peak = F.max_pool2d(prob.unsqueeze(1), 3, stride=1, padding=1).squeeze(1) == prob
+    ranked = torch.where(is_peak, prob, prob - 1.0).flatten(1)  # non-peaks rank below all peaks
+    _, index = ranked.topk(k, dim=1)
+    return prob.flatten(1).gather(1, index), labels.flatten(1).gather(1, index), index
+
+
+class HeatmapQueries(nn.Module):
+    """BEV features -> class heatmap logits and ``num_queries`` queries seeded at its peaks.
+
+    A query is the BEV feature at its peak cell plus embeddings of the peak's position and class,
+    then ``layers`` rounds of self-attention and attention to the BEV tokens.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        num_classes: int,
+        num_queries: int,
+        grid: BEVGrid,
+        size: tuple[int, int],
+        layers: int = 2,
+    ) -> None:
+        super().__init__()
+        self.grid = grid
+        self.num_queries = num_queries
+        self.heat = nn.Sequential(
+            nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(dim, num_classes, 1)
+        )
+        nn.init.constant_(self.heat[-1].bias, -math.log((1 - HEATMAP_PRIOR) / HEATMAP_PRIOR))
+        self.register_buffer("cells", bev_cell_centres(grid, size).flatten(0, 1), persistent=False)
+        self.pos = mlp(2, dim, dim)
+        self.cls_embed = nn.Embedding(num_classes, dim)
+        self.self_attn = nn.ModuleList(SelfAttention(dim) for _ in range(layers))
+        self.cross_attn = nn.ModuleList(CrossAttention(dim) for _ in range(layers))
+
+    def forward(
+        self, bev: Tensor, tokens: Tensor, extra: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """``(heat logits [B, K, R, C], queries [B, Q + E, D], peak xy [B, Q, 2], scores, labels)``.
+
+        ``extra [B, E, D]`` queries (the ego query) ride along after the peak queries.
+        """
+
+        heat = self.heat(bev)
+        scores, labels, index = heatmap_peaks(heat, self.num_queries)
+        peak_xy = self.cells[index]  # [B, Q, 2]
+        feat = tokens.gather(1, index.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
+        x = feat + self.pos(grid_to_unit(peak_xy, self.grid)) + self.cls_embed(labels)
+        x = torch.cat([x, extra], dim=1)
+        for sa, ca in zip(self.self_attn, self.cross_attn, strict=True):
+            x = ca(sa(x), tokens)
+        return heat, x, peak_xy, scores, labels
+
+
+class PeakBoxHead(nn.Module):
+    """Class logits (classes + no-object last) and box code per query, centre = peak + offset."""
+
+    def __init__(self, dim: int, num_classes: int) -> None:
+        super().__init__()
+        self.cls = mlp(dim, dim, num_classes + 1)
+        self.reg = mlp(dim, dim, 10)
+
+    def forward(self, queries: Tensor, peak_xy: Tensor) -> tuple[Tensor, Tensor]:
+        """``(logits [B, Q, K+1], code [B, Q, 10])`` with the centre in metres."""
+
+        raw = self.reg(queries)
+        return self.cls(queries), torch.cat([peak_xy + raw[..., :2], raw[..., 2:]], dim=-1)
