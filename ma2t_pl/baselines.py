@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, PLAN_STEPS
+from ma2t_pl.metrics.planning import horizon_index, plan_l2_errors
 
 PLAN_KEYS = ("ego_status", "command", "ego_fut_traj", "ego_fut_mask")
 MOTION_KEYS = ("gt_boxes", "agent_mask", "agent_fut_traj", "agent_fut_mask")
@@ -33,10 +34,10 @@ def gather(batches: Iterable[Mapping[str, Any]], keys: tuple[str, ...]) -> dict[
 def plan_l2_at_steps(pred: Tensor, target: Tensor, mask: Tensor) -> dict[str, float]:
     """UniAD convention: L2 at 1 s, 2 s and 3 s (step indices 1, 3, 5) and their mean."""
 
-    err = torch.linalg.norm(pred - target, dim=-1)  # [N, T]
+    err = plan_l2_errors(pred, target)  # [N, T]
     out = {}
     for seconds in (1, 2, 3):
-        i = int(seconds * KEYFRAME_HZ) - 1
+        i = horizon_index(seconds)
         valid = mask[:, i] > 0
         out[f"plan_l2_{seconds}s"] = float(err[valid, i].mean()) if valid.any() else float("nan")
     out["plan_l2_avg"] = sum(out[f"plan_l2_{s}s"] for s in (1, 2, 3)) / 3
