@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from lightning.fabric.utilities.rank_zero import rank_zero_only
 
 from ma2t_pl.evaluation.objectives import OBJECTIVES
 from ma2t_pl.evaluation.runner import (
@@ -144,9 +145,10 @@ def evaluate_main(args: list[str]) -> dict[str, Any]:
         work_dir=ns.out,
         figure=ns.out / "sample.png" if ns.figure else None,
     )
-    (ns.out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    written = write_tables(results, ns.out)
-    print(f"wrote {ns.out / 'results.json'}, " + ", ".join(str(p) for p in written))
+    if rank_zero_only.rank == 0:  # under DDP every rank holds the same results
+        (ns.out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+        written = write_tables(results, ns.out)
+        print(f"wrote {ns.out / 'results.json'}, " + ", ".join(str(p) for p in written))
     return results
 
 

@@ -4,9 +4,16 @@ Design: the loop is a :class:`LightningModule` (:class:`AttackedEvaluation`) run
 ``Trainer(inference_mode=False).validate`` on the datamodule's val scenes (in scene order). Each
 validation step perturbs the batch once per attack, runs the model on the perturbed inputs under
 ``no_grad`` and updates that attack's own fresh metric collection. Lightning gives the progress
-bar and ``limit_val_batches``; the torchmetrics states reduce at ``compute`` under DDP (where the
-datamodule gives each rank whole scenes), so multi-process numbers come from the same metrics.
-Only the single-process path is tested.
+bar and ``limit_val_batches``. Under DDP the datamodule gives each rank whole scenes (none
+repeated) and every number (task metrics, attack damage, sample counts, per-sample planning L2,
+seconds summed over ranks) comes from torchmetrics states reduced at ``compute``; both paths are
+tested (``tests/evaluation/test_evaluate_ddp.py`` runs ``scripts/evaluate_ddp_check.py``, which
+requires identical numbers with 1 and 2 processes). They match exactly when the batches match,
+i.e. when every val scene's length is a multiple of the batch size (a single-process batch can
+otherwise straddle two scenes, which changes that batch's attack seed and random start). Two
+DDP cases are refused alike on every rank: ``limit_batches`` (Lightning counts it per rank, so
+it would judge other samples than a single process) and a rank without val batches (Lightning
+skips the loop there and the other ranks would wait forever in the reduction).
 
 Attacks (:class:`AttackSpec`) come in five kinds:
 
@@ -36,6 +43,7 @@ from typing import Any, Literal
 
 import torch
 from lightning.pytorch import LightningModule, Trainer
+from lightning.pytorch.utilities import rank_zero_only
 from torch import Tensor, nn
 from torchmetrics import Metric
 
@@ -227,15 +235,19 @@ class AttackStats(Metric):
         self.add_state("attacked", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("samples", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("forwards", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("seconds", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("plan_l2", [], dist_reduce_fx="cat")
 
-    def update(self, perturbed: Perturbed, plan_l2: Tensor) -> None:  # type: ignore[override]
+    def update(  # type: ignore[override]
+        self, perturbed: Perturbed, plan_l2: Tensor, seconds: float
+    ) -> None:
         if perturbed.damage is not None and perturbed.clean_damage is not None:
             self.damage += perturbed.damage.detach().double().sum()
             self.clean_damage += perturbed.clean_damage.detach().double().sum()
             self.attacked += perturbed.damage.numel()
         self.samples += plan_l2.numel()
         self.forwards += perturbed.forwards
+        self.seconds += seconds
         self.plan_l2.append(plan_l2.detach().float())
 
     def compute(self) -> dict[str, Any]:
@@ -249,6 +261,7 @@ class AttackStats(Metric):
             "samples": int(self.samples),
             "forwards": int(self.forwards),
             "plan_l2_per_sample": [float(v) for v in plan.cpu()],
+            "seconds": round(float(self.seconds), 3),
         }
 
 
@@ -274,8 +287,23 @@ class AttackedEvaluation(LightningModule):
         keys = [f"a{i}" for i in range(len(self.specs))]
         self.task_metrics = nn.ModuleDict({k: build_metrics(model) for k in keys})
         self.attack_stats = nn.ModuleDict({k: AttackStats() for k in keys})
-        self.seconds = [0.0] * len(self.specs)
         self.results: dict[str, dict[str, Any]] = {}
+
+    def setup(self, stage: str) -> None:
+        """Under DDP, fail on every rank if one rank has no val batches (module docstring)."""
+        trainer = self.trainer
+        if trainer.world_size < 2 or trainer.datamodule is None:
+            return
+        batches = len(trainer.datamodule.val_dataloader())
+        local = torch.tensor(batches, device=trainer.strategy.root_device)
+        counts = trainer.strategy.all_gather(local).flatten().tolist()
+        empty = [rank for rank, n in enumerate(counts) if n == 0]
+        if empty:
+            raise ValueError(
+                f"evaluation under DDP: rank(s) {empty} of {trainer.world_size} get no val "
+                f"batches (val batches per rank: {counts}); each rank needs at least one whole "
+                "val scene, so use fewer devices or more val scenes"
+            )
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         seed = batch_seed(self.settings.seed, batch, batch_idx)
@@ -291,20 +319,14 @@ class AttackedEvaluation(LightningModule):
                 out.outputs["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"]
             )
             self.task_metrics[f"a{i}"].update(out.outputs, perturbed.batch)
-            self.attack_stats[f"a{i}"].update(perturbed, plan)
-            self.seconds[i] += time.perf_counter() - start
+            self.attack_stats[f"a{i}"].update(perturbed, plan, time.perf_counter() - start)
 
     def on_validation_epoch_end(self) -> None:
         self.results = {}
         for i, spec in enumerate(self.specs):
             metrics = {k: _number(v) for k, v in self.task_metrics[f"a{i}"].compute().items()}
             stats = self.attack_stats[f"a{i}"].compute()
-            self.results[spec.label] = {
-                "kind": spec.kind,
-                "metrics": metrics,
-                **stats,
-                "seconds": round(self.seconds[i], 3),
-            }
+            self.results[spec.label] = {"kind": spec.kind, "metrics": metrics, **stats}
             self.task_metrics[f"a{i}"].reset()
             self.attack_stats[f"a{i}"].reset()
 
@@ -347,8 +369,17 @@ def evaluate_model(
     store_root: Path | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Results per attack label: ``metrics`` (every task metric), damage, seconds, samples."""
+    run = run or EvaluationRun()
+    trainer = run.trainer()
+    full = isinstance(run.limit_batches, float) and run.limit_batches == 1.0
+    if trainer.world_size > 1 and not full:
+        raise ValueError(
+            f"limit_batches={run.limit_batches!r} with {trainer.world_size} processes: Lightning "
+            "limits each rank's batches, so the run would judge other samples than one process "
+            "does; evaluate all batches (1.0) under DDP, or limit batches with devices=1"
+        )
     module = AttackedEvaluation(model, specs, settings, store_root)
-    (run or EvaluationRun()).trainer().validate(module, datamodule=datamodule, verbose=False)
+    trainer.validate(module, datamodule=datamodule, verbose=False)
     return module.results
 
 
@@ -422,10 +453,11 @@ def evaluate(
     """Every checkpoint under every attack, optional black-box transfer and sanity checks.
 
     Returns the results document (``settings``, ``models``, ``sources``, ``sanity``) that
-    ``ma2t evaluate`` writes as ``results.json``. Transfer sources are built from the class their
-    checkpoint records (the config's ``init_args`` apply when it is the configured class); their
-    image attacks' perturbations are stored under ``work_dir/transfer/<source>/<attack>``.
-    ``figure`` names a PNG of the first val sample (:func:`sample_figure`).
+    ``ma2t evaluate`` writes as ``results.json``; under DDP every rank returns the same numbers.
+    Transfer sources are built from the class their checkpoint records (the config's
+    ``init_args`` apply when it is the configured class); their image attacks' perturbations are
+    stored under ``work_dir/transfer/<source>/<attack>``. ``figure`` names a PNG of the first val
+    sample (:func:`sample_figure`), drawn by rank 0 only.
     """
     run = run or EvaluationRun()
     results: dict[str, Any] = {
@@ -465,7 +497,9 @@ def evaluate(
                     stacklevel=2,
                 )
     if figure is not None:
-        results["figure"] = str(sample_figure(figure, models, datamodule, specs, settings))
+        results["figure"] = str(figure)
+        if rank_zero_only.rank == 0:  # one writer under DDP, and rank 0 holds the first sample
+            sample_figure(figure, models, datamodule, specs, settings)
     return results
 
 
