@@ -10,7 +10,6 @@ positional embedding. No learned flatten: a feature moves in BEV exactly as the 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from datamodules.spec import BEVGrid
@@ -52,24 +51,43 @@ def lift_features(
 
     ``feats [B, N, C, h, w]`` are feature maps of images of ``image_size = (H, W)`` pixels;
     ``lidar2img`` maps to those pixels. A point seen by no camera gets zeros.
+
+    Bilinear sampling as ``grid_sample(align_corners=False, padding_mode="zeros")`` does it, but
+    only for the (sample, camera, point) triples that see the point (about one camera in six),
+    as row gathers from channels-last features: forward and backward cost scale with the seen
+    points, and the backward is a row-wise ``index_add`` instead of a per-channel scatter.
     """
 
-    b, n, c = feats.shape[:3]
+    b, n, c, h, w = feats.shape
+    num_points = points.shape[0]
     height, width = image_size
     uv, depth = project_points(points, lidar2img.to(feats.dtype))
     # pixel centres at integer coordinates -> grid_sample's align_corners=False normalisation
     norm = torch.stack([(2 * uv[..., 0] + 1) / width - 1, (2 * uv[..., 1] + 1) / height - 1], -1)
     valid = (depth > min_depth) & (norm.abs() <= 1).all(dim=-1)  # [B, N, P]
-    norm = torch.where(valid.unsqueeze(-1), norm, torch.full_like(norm, 2.0))
-    sampled = F.grid_sample(
-        feats.flatten(0, 1),
-        norm.flatten(0, 1).unsqueeze(2),  # [B*N, P, 1, 2]
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=False,
-    ).view(b, n, c, -1)
-    weight = valid.to(feats.dtype).unsqueeze(2)  # [B, N, 1, P]
-    return (sampled * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+    # grid_sample samples in float32 under autocast: so does this
+    low = feats.dtype in (torch.float16, torch.bfloat16)
+    dtype = torch.float32 if low and torch.is_autocast_enabled(feats.device.type) else feats.dtype
+    bi, ni, pi = valid.nonzero(as_tuple=True)
+    seen = norm[bi, ni, pi].to(dtype)  # [V, 2]
+    ix = ((seen[:, 0] + 1) * w - 1) / 2  # feature-map pixel coordinates, as grid_sample's
+    iy = ((seen[:, 1] + 1) * h - 1) / 2
+    x0, y0 = ix.floor(), iy.floor()
+    table = feats.to(dtype).permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)
+    base = (bi * n + ni) * (h * w)
+    sampled = feats.new_zeros((), dtype=dtype)
+    for xc, yc, weight in (
+        (x0, y0, (x0 + 1 - ix) * (y0 + 1 - iy)),
+        (x0 + 1, y0, (ix - x0) * (y0 + 1 - iy)),
+        (x0, y0 + 1, (x0 + 1 - ix) * (iy - y0)),
+        (x0 + 1, y0 + 1, (ix - x0) * (iy - y0)),
+    ):
+        inside = (xc >= 0) & (xc < w) & (yc >= 0) & (yc < h)  # zero padding outside
+        row = base + (yc.clamp(0, h - 1) * w + xc.clamp(0, w - 1)).long()
+        sampled = sampled + table.index_select(0, row) * (weight * inside).unsqueeze(-1)
+    total = table.new_zeros(b * num_points, c).index_add_(0, bi * num_points + pi, sampled)
+    count = valid.sum(1).clamp(min=1).to(dtype)  # [B, P]
+    return (total.view(b, -1, c) / count.unsqueeze(-1)).transpose(1, 2).contiguous()
 
 
 class BEVEncoder(nn.Module):

@@ -44,10 +44,16 @@ def centre_heatmap_targets(
     inside = agent_mask & (ij >= 0).all(-1) & (ij[..., 0] < cols) & (ij[..., 1] < rows)
     centre = lo + (ij + 0.5) * cell
     cells = bev_cell_centres(grid, size).to(gt_boxes)  # [R, C, 2]
-    d2 = (((cells - centre[:, :, None, None]) / cell) ** 2).sum(-1)  # [B, A, R, C]
-    gauss = torch.exp(-d2 / (2 * sigma**2)) * inside[..., None, None].to(gt_boxes.dtype)
-    onehot = F.one_hot(gt_labels.clamp(min=0), num_classes).to(gt_boxes.dtype)  # [B, A, K]
-    return (gauss.unsqueeze(2) * onehot[..., None, None]).amax(dim=1)
+    # The Gaussian is separable: one exp per column and per row instead of per cell.
+    dx = (cells[0, :, 0] - centre[..., 0:1]) / cell[0]  # [B, A, C]
+    dy = (cells[:, 0, 1] - centre[..., 1:2]) / cell[1]  # [B, A, R]
+    gx = torch.exp(-(dx**2) / (2 * sigma**2))
+    gy = torch.exp(-(dy**2) / (2 * sigma**2)) * inside.unsqueeze(-1).to(gt_boxes.dtype)
+    gauss = (gy.unsqueeze(-1) * gx.unsqueeze(-2)).flatten(2)  # [B, A, R*C]
+    # per class, the max over that class's agents (0 where it has none)
+    index = gt_labels.clamp(min=0).unsqueeze(-1).expand_as(gauss)
+    heat = gauss.new_zeros(gauss.shape[0], num_classes, rows * cols)
+    return heat.scatter_reduce_(1, index, gauss, reduce="amax").view(-1, num_classes, rows, cols)
 
 
 def focal_heatmap_loss(

@@ -153,9 +153,11 @@ class DenseHead(nn.Module):
         self.out = nn.Conv2d(dim // 2, out_channels, 3, padding=1)
 
     def forward(self, bev: Tensor) -> Tensor:
-        x = self.reduce(bev)
+        # channels_last: oneDNN convs and the bilinear upsample (and their backward) run about
+        # twice as fast on CPU in this layout, with the same values up to float round-off.
+        x = self.reduce(bev.contiguous(memory_format=torch.channels_last))
         x = F.interpolate(x, size=self.out_size, mode="bilinear", align_corners=False)
-        return self.out(x)
+        return self.out(x).contiguous()
 
 
 class TrajectoryHead(nn.Module):
