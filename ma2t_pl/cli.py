@@ -126,11 +126,18 @@ def report_main(args: list[str]) -> list[Path]:
     return run(args)
 
 
+def experiment_main(args: list[str]) -> dict[str, Any]:
+    from ma2t_pl.experiments.cli import experiment_main as run
+
+    return run(args)
+
+
 COMMANDS = {
     "data": data_main,
     "baselines": baselines_main,
     "evaluate": evaluate_main,
     "report": report_main,
+    "experiment": experiment_main,
 }
 
 

@@ -1,0 +1,403 @@
+"""The steps an experiment is made of (train, evaluate, transfer) and how each runs exactly once.
+
+Every step writes its result file last and atomically (``done.json`` of a training run,
+``results.json`` of an evaluation), so "the file exists" means "the step finished": a rerun of
+the experiment skips it. A training run killed half way resumes from its ``last.ckpt``.
+
+Training goes through the project's own ``ma2t fit``: the step writes a complete LightningCLI
+config (the method's file from ``configs/`` with the preset's data, schedule and paths filled
+in) to ``<out>/configs/<job>.yaml`` and runs ``ma2t fit --config`` on it, so any run of an
+experiment can be repeated or moved to a cluster on its own with that one file. Under DDP (e.g.
+``srun`` with several tasks) every rank runs every step; only rank 0 writes result files, and
+which steps to skip is decided once, before any runs, so all ranks agree.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+from lightning.fabric.utilities.rank_zero import rank_zero_only
+
+from ma2t_pl.experiments.presets import Preset, Schedule
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+METHODS: tuple[str, ...] = ("vanilla", "ma2t", "fat", "p1", "p2", "pinf")
+
+
+@dataclass
+class Workspace:
+    """The output folder of a preset's experiments and how to run their steps."""
+
+    root: Path
+    preset: Preset
+    accelerator: str = "auto"
+    devices: int | str = 1
+    num_nodes: int = 1
+    progress: bool = True
+
+    @property
+    def runs(self) -> Path:
+        return self.root / "runs"
+
+    @property
+    def evals(self) -> Path:
+        return self.root / "eval"
+
+    def checkpoint(self, ref: str) -> Path:
+        """``job`` -> its ``last.ckpt``; ``job@epoch-02`` -> that epoch's checkpoint."""
+        job, _, tag = ref.partition("@")
+        return self.runs / job / "checkpoints" / f"{tag or 'last'}.ckpt"
+
+    def data_root(self) -> str | None:
+        """The dataroot of the preset: generated once under the workspace, or the default."""
+        spec = self.preset.generated
+        if spec is None:
+            return None
+        root = self.root / "data" / "nuscenes"
+        if not root.exists():
+            from datamodules.generate import generate_dataroot
+
+            tmp = root.with_name(f".nuscenes.tmp-{os.getpid()}")
+            shutil.rmtree(tmp, ignore_errors=True)
+            generate_dataroot(
+                tmp,
+                scenes=spec.scenes,
+                seed=spec.seed,
+                image_size=spec.image_size,
+                version=spec.version,
+                workers=1,
+                samples_per_scene=spec.samples_per_scene,
+            )
+            try:
+                os.rename(tmp, root)
+            except OSError:  # another rank was first
+                shutil.rmtree(tmp, ignore_errors=True)
+        return str(root)
+
+    def data_section(self) -> dict[str, Any]:
+        cache = str(self.root / "cache") if self.preset.generated else None
+        return self.preset.data_section(self.data_root(), cache)
+
+    def datamodule(self) -> Any:
+        from datamodules.datamodule import NuScenesDataModule
+
+        return NuScenesDataModule(**self.data_section())
+
+    def model_section(self, model: str) -> tuple[str, dict[str, Any]]:
+        from ma2t_pl.models import MODELS
+
+        if model not in MODELS:
+            raise ValueError(f"unknown model {model!r}; known: {', '.join(sorted(MODELS))}")
+        cls = MODELS[model]
+        return f"{cls.__module__}.{cls.__qualname__}", dict(self.preset.model_args.get(model, {}))
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Rank 0 writes ``data`` to ``path`` via a temporary file, so a reader never sees half."""
+    if rank_zero_only.rank != 0:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------- training
+@dataclass
+class TrainJob:
+    """One ``ma2t fit``: a method's config for one model and seed, with ablation edits.
+
+    ``points`` replaces the adversary's budgets (``{point: {norm, eps, ...}}``), ``objective``
+    its objective, ``dwaa`` updates the DWAA callback's arguments, ``freeze`` lists module
+    prefixes not to train, ``every_epoch`` keeps a checkpoint per epoch (``job@epoch-NN``).
+    """
+
+    name: str
+    method: str
+    model: str
+    seed: int
+    schedule: Schedule
+    init_from: str | None = None
+    points: Mapping[str, Mapping[str, Any]] | None = None
+    objective: str | None = None
+    dwaa: Mapping[str, Any] = field(default_factory=dict)
+    freeze: Sequence[str] = ()
+    every_epoch: bool = False
+
+    @property
+    def base_config(self) -> Path:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
+        return CONFIGS / f"{self.method}_{self.model}.yaml"
+
+    def done_file(self, ws: Workspace) -> Path:
+        return ws.runs / self.name / "done.json"
+
+    def config(self, ws: Workspace) -> dict[str, Any]:
+        """The complete LightningCLI config of this run."""
+        cfg = copy.deepcopy(yaml.safe_load(self.base_config.read_text()))
+        cfg["seed_everything"] = self.seed
+        trainer = cfg["trainer"]
+        trainer.update(
+            accelerator=ws.accelerator,
+            devices=ws.devices,
+            num_nodes=ws.num_nodes,
+            max_epochs=self.schedule.epochs,
+            limit_train_batches=self.schedule.train_batches,
+            limit_val_batches=ws.preset.train_val_batches,
+            enable_progress_bar=ws.progress,
+        )
+        trainer["logger"]["init_args"].update(save_dir=str(ws.runs), name=self.name, version="tb")
+        callbacks = trainer["callbacks"]
+        for cb in callbacks:
+            args = cb.setdefault("init_args", {})
+            if cb["class_path"].endswith("ModelCheckpoint"):
+                args["dirpath"] = str(ws.runs / self.name / "checkpoints")
+                if self.every_epoch:
+                    args.update(
+                        filename="epoch-{epoch:02d}",
+                        auto_insert_metric_name=False,
+                        save_top_k=-1,
+                        every_n_epochs=1,
+                    )
+            if cb["class_path"].endswith("DWAA"):
+                args["interval"] = ws.preset.dwaa_interval
+                args.update(self.dwaa)
+        if self.dwaa and not any(cb["class_path"].endswith("DWAA") for cb in callbacks):
+            raise ValueError(f"job {self.name}: {self.base_config.name} has no DWAA callback")
+        model = cfg["model"]
+        class_path, init_args = ws.model_section(self.model)
+        model["model"] = {"class_path": class_path, "init_args": init_args}
+        model["init_checkpoint"] = (
+            str(ws.checkpoint(self.init_from)) if self.init_from is not None else None
+        )
+        if self.freeze:
+            model["freeze"] = list(self.freeze)
+        adversary = model.get("adversary")
+        if (self.points is not None or self.objective is not None) and adversary is None:
+            raise ValueError(f"job {self.name}: {self.base_config.name} trains without noise")
+        if self.points is not None:
+            adversary["points"] = {k: dict(v) for k, v in self.points.items()}
+        if self.objective is not None:
+            adversary["objective"] = self.objective
+        cfg["data"] = ws.data_section()
+        return cfg
+
+    def run(self, ws: Workspace) -> dict[str, Any]:
+        from ma2t_pl.cli import lightning_main
+
+        config_path = ws.root / "configs" / f"{self.name}.yaml"
+        config_path.parent.mkdir(parents=True, exist_ok=True)
+        if rank_zero_only.rank == 0:
+            config_path.write_text(yaml.safe_dump(self.config(ws), sort_keys=False))
+        else:  # every rank needs the file; wait for rank 0's
+            while not config_path.exists():
+                time.sleep(0.5)
+        args = ["fit", "--config", str(config_path)]
+        last = ws.checkpoint(self.name)
+        resumed = last.exists()
+        if resumed:
+            args += ["--ckpt_path", str(last)]  # an interrupted run continues
+        start = time.perf_counter()
+        cli = lightning_main(args)
+        record = {
+            "job": self.name,
+            "config": str(config_path),
+            "wall_s": round(time.perf_counter() - start, 1),
+            "resumed": resumed,
+            "global_step": int(cli.trainer.global_step),
+            "skipped_steps": int(getattr(cli.model, "skipped_steps", 0)),
+            "val": {k: float(v) for k, v in cli.trainer.callback_metrics.items()},
+            "loss_weights": dict(getattr(cli.model, "loss_weights", {})),
+        }
+        write_json(self.done_file(ws), record)
+        return record
+
+
+# -------------------------------------------------------------------------------- evaluation
+@dataclass
+class EvalJob:
+    """``ma2t evaluate`` of some checkpoints of one architecture, as one results.json."""
+
+    name: str
+    model: str
+    checkpoints: Mapping[str, str]
+    attacks: str = "clean"
+    adaptive: str = ""
+    corruptions: str = ""
+    sanity: bool = False
+    figure: bool = False
+    seed: int = 0
+
+    def done_file(self, ws: Workspace) -> Path:
+        return ws.evals / self.name / "results.json"
+
+    def run(self, ws: Workspace) -> dict[str, Any]:
+        from ma2t_pl.evaluation.report import write_tables
+        from ma2t_pl.evaluation.runner import evaluate, parse_attacks
+
+        out = ws.evals / self.name
+        out.mkdir(parents=True, exist_ok=True)
+        class_path, init_args = ws.model_section(self.model)
+        start = time.perf_counter()
+        results = evaluate(
+            {label: ws.checkpoint(ref) for label, ref in self.checkpoints.items()},
+            ws.datamodule(),
+            parse_attacks(self.attacks, self.adaptive, self.corruptions),
+            attack_settings(ws.preset, self.seed),
+            evaluation_run(ws),
+            class_path=class_path,
+            init_args=init_args,
+            sanity=self.sanity,
+            work_dir=out,
+            figure=out / "sample.png" if self.figure else None,
+        )
+        results["wall_s"] = round(time.perf_counter() - start, 1)
+        if rank_zero_only.rank == 0:
+            write_tables(results, out)
+        write_json(self.done_file(ws), results)
+        return results
+
+
+@dataclass
+class TransferJob:
+    """Black-box transfer (Table II): perturbations made on ``sources``, judged on ``targets``.
+
+    ``sources`` maps a row label to ``(architecture, checkpoint ref)``; the image attacks of
+    ``attacks`` are run on each source, stored, and applied to every target; each cell keeps
+    the strongest of them, as the paper reports. The results document has the layout of
+    ``ma2t evaluate --transfer-from`` (``models.<target>.transfer.<source>``).
+    """
+
+    name: str
+    model: str
+    targets: Mapping[str, str]
+    sources: Mapping[str, tuple[str, str]]
+    attacks: str
+    seed: int = 0
+
+    def done_file(self, ws: Workspace) -> Path:
+        return ws.evals / self.name / "results.json"
+
+    def run(self, ws: Workspace) -> dict[str, Any]:
+        from ma2t_pl.evaluation.report import write_tables
+        from ma2t_pl.evaluation.runner import AttackSpec, evaluate_model, load_model, parse_attacks
+        from ma2t_pl.evaluation.transfer import strongest
+
+        out = ws.evals / self.name
+        specs = [s for s in parse_attacks(self.attacks) if s.kind == "image"]
+        if not specs:
+            raise ValueError(f"transfer job {self.name}: needs image attacks, got {self.attacks}")
+        settings, run, dm = (
+            attack_settings(ws.preset, self.seed),
+            evaluation_run(ws),
+            ws.datamodule(),
+        )
+        start = time.perf_counter()
+        results: dict[str, Any] = {
+            "settings": {"attacks": [s.label for s in specs], "seed": self.seed},
+            "models": {},
+            "sources": {},
+            "sanity": None,
+        }
+        targets = {
+            label: load_model(ws.checkpoint(ref), *ws.model_section(self.model))
+            for label, ref in self.targets.items()
+        }
+        for label, ref in self.targets.items():
+            results["models"][label] = {
+                "checkpoint": str(ws.checkpoint(ref)),
+                "attacks": {},
+                "transfer": {},
+            }
+        for source, (arch, ref) in self.sources.items():
+            model = load_model(ws.checkpoint(ref), *ws.model_section(arch))
+            store = out / "store" / source
+            results["sources"][source] = {
+                "checkpoint": str(ws.checkpoint(ref)),
+                "architecture": arch,
+                "attacks": evaluate_model(model, dm, specs, settings, run, store),
+            }
+            stored = [
+                AttackSpec(s.label, "transfer", s.label, store=store / s.label) for s in specs
+            ]
+            for label, target in targets.items():
+                attacks = evaluate_model(target, dm, stored, settings, run)
+                results["models"][label]["transfer"][source] = {
+                    "attacks": attacks,
+                    "strongest": strongest(attacks),
+                }
+        results["wall_s"] = round(time.perf_counter() - start, 1)
+        if rank_zero_only.rank == 0:
+            write_tables(results, out)
+        write_json(self.done_file(ws), results)
+        return results
+
+
+def attack_settings(preset: Preset, seed: int) -> Any:
+    from ma2t_pl.evaluation.runner import AttackSettings
+
+    return AttackSettings(
+        steps=preset.attack_steps,
+        restarts=preset.attack_restarts,
+        square_queries=preset.square_queries,
+        objective="total",
+        seed=seed,
+    )
+
+
+def evaluation_run(ws: Workspace) -> Any:
+    from ma2t_pl.evaluation.runner import EvaluationRun
+
+    return EvaluationRun(
+        limit_batches=ws.preset.eval_batches,
+        accelerator=ws.accelerator,
+        devices=ws.devices,
+        progress=ws.progress,
+        trainer_kwargs={"num_nodes": ws.num_nodes} if ws.num_nodes > 1 else {},
+    )
+
+
+Job = TrainJob | EvalJob | TransferJob
+
+
+def unique_jobs(jobs: Sequence[Job]) -> dict[str, Job]:
+    """The jobs by name, in first-seen order; one name must always mean the same job."""
+    unique: dict[str, Job] = {}
+    for job in jobs:
+        if job.name in unique and unique[job.name] != job:
+            raise ValueError(f"two different jobs are both named {job.name!r}")
+        unique[job.name] = job
+    return unique
+
+
+def run_jobs(jobs: Sequence[Job], ws: Workspace, log: Any = print) -> dict[str, dict[str, Any]]:
+    """Run the jobs not finished yet, in order; returns every job's record by name.
+
+    A job name may appear in several experiments; it runs once. Which jobs to skip is decided
+    before the first one runs, so every rank of a multi-process run takes the same decisions.
+    """
+    unique = unique_jobs(jobs)
+    finished = {name for name, job in unique.items() if job.done_file(ws).exists()}
+    records: dict[str, dict[str, Any]] = {}
+    for k, (name, job) in enumerate(unique.items(), start=1):
+        kind = type(job).__name__.removesuffix("Job").lower()
+        if name in finished:
+            log(f"[{k}/{len(unique)}] {kind} {name}: done, skipped")
+        else:
+            log(f"[{k}/{len(unique)}] {kind} {name}: running")
+            job.run(ws)
+        if not job.done_file(ws).exists() and rank_zero_only.rank == 0:
+            raise RuntimeError(f"job {name} finished without writing {job.done_file(ws)}")
+        if rank_zero_only.rank == 0:
+            records[name] = json.loads(job.done_file(ws).read_text())
+    return records

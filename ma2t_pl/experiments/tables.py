@@ -1,0 +1,144 @@
+"""An experiment's tables from its evaluation results: values, mean and spread over seeds.
+
+Each cell of a :class:`~ma2t_pl.experiments.catalogue.TableSpec` names, per seed, the
+results file (an eval job), the checkpoint label in it and the attack label; the cell is the
+mean over seeds, with the sample standard deviation when there are several. Transfer cells read
+the strongest transferred attack and name it. Missing values print as ``-``; nothing is
+interpolated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from ma2t_pl.experiments.catalogue import Experiment, TableSpec
+from ma2t_pl.experiments.jobs import Workspace
+
+
+class ResultsCache:
+    """Reads each eval job's results.json once."""
+
+    def __init__(self, ws: Workspace) -> None:
+        self.ws = ws
+        self._data: dict[str, dict[str, Any]] = {}
+
+    def get(self, job: str) -> dict[str, Any] | None:
+        if job not in self._data:
+            path = self.ws.evals / job / "results.json"
+            if not path.is_file():
+                return None
+            self._data[job] = json.loads(path.read_text())
+        return self._data[job]
+
+
+def cell_value(
+    cache: ResultsCache, spec: TableSpec, job: str, label: str, attack: str
+) -> tuple[float | None, str | None]:
+    """The metric of one seed's cell, and (transfer tables) the strongest attack's name."""
+    results = cache.get(job)
+    if results is None or label not in results["models"]:
+        return None, None
+    model = results["models"][label]
+    if spec.transfer:
+        entry = model.get("transfer", {}).get(attack)
+        if entry is None:
+            return None, None
+        best = entry["strongest"]
+        return entry["attacks"][best]["metrics"].get(spec.metric), best
+    entry = model["attacks"].get(attack)
+    return (None if entry is None else entry["metrics"].get(spec.metric)), None
+
+
+def table_values(cache: ResultsCache, spec: TableSpec) -> dict[str, dict[str, dict[str, Any]]]:
+    """``values[row][column] = {"mean", "std", "n", "values", "strongest"}``."""
+    values: dict[str, dict[str, dict[str, Any]]] = {}
+    for row in spec.rows:
+        values[row] = {}
+        for col in spec.columns:
+            seeds = [cell_value(cache, spec, *src) for src in spec.cells.get((row, col), [])]
+            numbers = [v for v, _ in seeds if v is not None and math.isfinite(v)]
+            values[row][col] = summarise(numbers, [s for _, s in seeds if s])
+        for name, members in spec.averages.items():
+            means = [values[row][m]["mean"] for m in members if m in values[row]]
+            means = [m for m in means if m is not None]
+            complete = len(means) == len(members)
+            values[row][name] = summarise([statistics.fmean(means)] if complete else [], [])
+    return values
+
+
+def summarise(numbers: list[float], strongest: list[str]) -> dict[str, Any]:
+    return {
+        "mean": statistics.fmean(numbers) if numbers else None,
+        "std": statistics.stdev(numbers) if len(numbers) > 1 else None,
+        "n": len(numbers),
+        "values": numbers,
+        "strongest": sorted(set(strongest)),
+    }
+
+
+def fmt_cell(cell: Mapping[str, Any], percent: bool = False) -> str:
+    if cell["mean"] is None:
+        return "-"
+    scale = 100.0 if percent else 1.0
+    text = f"{cell['mean'] * scale:.2f}"
+    if cell["std"] is not None:
+        text += f" ± {cell['std'] * scale:.2f}"
+    if cell["strongest"]:
+        text += f" ({'/'.join(cell['strongest'])})"
+    return text
+
+
+def columns_of(spec: TableSpec) -> list[str]:
+    """Table columns with each average placed before the last column (the paper's AVG)."""
+    if not spec.averages:
+        return list(spec.columns)
+    return [*spec.columns[:-1], *spec.averages, spec.columns[-1]]
+
+
+def render(spec: TableSpec, values: Mapping[str, Mapping[str, Any]]) -> str:
+    percent = spec.metric.startswith("plan_col")
+    columns = columns_of(spec)
+    lines = [f"### {spec.title}", ""]
+    if spec.note:
+        lines += [spec.note, ""]
+    lines.append("| | " + " | ".join(columns) + " |")
+    lines.append("|---" * (len(columns) + 1) + "|")
+    for row in spec.rows:
+        cells = [fmt_cell(values[row][c], percent) for c in columns]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def experiment_report(
+    exp: Experiment, ws: Workspace, records: Mapping[str, Mapping[str, Any]]
+) -> dict:
+    """Markdown and the numbers behind it, for ``<out>/<experiment>/``."""
+    cache = ResultsCache(ws)
+    tables = []
+    markdown = [f"# {exp.name} (preset {ws.preset.name}, seeds {list(ws.preset.seeds)})", ""]
+    for spec in exp.tables:
+        values = table_values(cache, spec)
+        tables.append({"title": spec.title, "metric": spec.metric, "values": values})
+        markdown.append(render(spec, values))
+    timing = [{"job": name, "wall_s": r.get("wall_s")} for name, r in records.items()]
+    markdown += ["### Wall time per job (s)", "", "| job | wall s |", "|---|---|"]
+    markdown += [f"| {t['job']} | {t['wall_s']} |" for t in timing]
+    return {"tables": tables, "timing": timing, "markdown": "\n".join(markdown) + "\n"}
+
+
+def write_experiment_report(
+    exp: Experiment, ws: Workspace, records: Mapping[str, Mapping[str, Any]]
+) -> Path:
+    report = experiment_report(exp, ws, records)
+    folder = ws.root / exp.name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "tables.md").write_text(report["markdown"])
+    (folder / "tables.json").write_text(
+        json.dumps({k: report[k] for k in ("tables", "timing")}, indent=2) + "\n"
+    )
+    return folder / "tables.md"

@@ -1,0 +1,131 @@
+"""``ma2t experiment``: every experiment end to end on the tiny preset, resumability, tables."""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+from ma2t_pl.cli import main
+from ma2t_pl.experiments import EXPERIMENTS, Workspace, get_experiment, get_preset
+from ma2t_pl.experiments.catalogue import BASELINES, TableSpec
+from ma2t_pl.experiments.tables import ResultsCache, render, table_values
+
+PLAN = "plan_l2_at_avg"
+
+
+@pytest.fixture(scope="module")
+def tiny_out(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Every experiment once; one thread, because tiny tensors gain nothing from two and a
+    second thread fighting another process for a core slows every op down many times."""
+    out = tmp_path_factory.mktemp("experiments") / "tiny"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        main(["experiment", "all", "--preset", "tiny", "--out", str(out), "--no-progress"])
+        yield out
+    finally:
+        torch.set_num_threads(threads)
+
+
+def tables_of(out: Path, name: str) -> list[dict]:
+    return json.loads((out / name / "tables.json").read_text())["tables"]
+
+
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_every_experiment_writes_complete_planning_tables(tiny_out: Path, name: str):
+    assert (tiny_out / name / "tables.md").is_file()
+    specs = get_experiment(name, get_preset("tiny")).tables
+    tables = tables_of(tiny_out, name)
+    assert [t["title"] for t in tables] == [s.title for s in specs]
+    for spec, table in zip(specs, tables, strict=True):
+        assert list(table["values"]) == spec.rows
+        for row in spec.rows:
+            assert set(table["values"][row]) == set(spec.columns) | set(spec.averages)
+            if spec.metric == PLAN:  # every planning cell is a real number, never a gap
+                for col, cell in table["values"][row].items():
+                    assert isinstance(cell["mean"], float), (spec.title, row, col)
+    markdown = (tiny_out / name / "tables.md").read_text()
+    assert all(f"### {s.title}" in markdown for s in specs)
+
+
+def test_main_table_has_the_papers_layout(tiny_out: Path):
+    table = tables_of(tiny_out, "main-table")[0]
+    assert table["title"].startswith("Table I (uniad_mini)")
+    rows = list(table["values"])
+    assert rows == ["fgsm", "mifgsm", "pgd_l1", "pgd_l2", "pgd_linf", "autoattack", "clean"]
+    for row in rows:
+        cells = table["values"][row]
+        members = [cells[m]["mean"] for m in ("F-AT", "P1", "P2", "Pinf")]
+        assert cells["AT AVG"]["mean"] == pytest.approx(statistics.fmean(members))
+    transfer = tables_of(tiny_out, "main-table")[2]
+    assert list(transfer["values"]) == ["Vanilla", "Trad. AT (Pinf)", "vad_mini vanilla"]
+    for _, method in BASELINES:  # each cell names the transferred attack that did most damage
+        assert transfer["values"]["Vanilla"][method]["strongest"], method
+    assert (tiny_out / "main-table" / "report" / "plan_l2_violin.png").is_file()
+    assert (tiny_out / "eval" / "figure_uniad_mini_s0" / "sample.png").is_file()
+
+
+def test_attacks_do_damage_in_the_tables(tiny_out: Path):
+    """Sanity of the pipeline, not of the defence: PGD hurts the vanilla model's plan."""
+    values = tables_of(tiny_out, "quickstart")[0]["values"]
+    assert values["Vanilla"]["pgd_linf"]["mean"] > values["Vanilla"]["clean"]["mean"]
+
+
+def test_a_rerun_skips_every_finished_job(tiny_out: Path, capsys: pytest.CaptureFixture):
+    stamps = {p: p.stat().st_mtime_ns for p in tiny_out.rglob("done.json")}
+    capsys.readouterr()
+    main(["experiment", "main-table", "--preset", "tiny", "--out", str(tiny_out), "--no-progress"])
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("[")]
+    assert lines and all(ln.endswith("done, skipped") for ln in lines)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+def test_an_interrupted_training_resumes_from_its_last_checkpoint(tiny_out: Path):
+    done = tiny_out / "runs" / "ma2t_uniad_mini_s0" / "done.json"
+    before = json.loads(done.read_text())
+    done.unlink()  # as if the process died after its last checkpoint
+    main(["experiment", "quickstart", "--preset", "tiny", "--out", str(tiny_out), "--no-progress"])
+    assert not done.exists()  # quickstart does not need that run
+    main(["experiment", "dwaa", "--preset", "tiny", "--out", str(tiny_out), "--no-progress"])
+    after = json.loads(done.read_text())
+    assert after["resumed"] is True
+    assert after["global_step"] == before["global_step"]
+
+
+def test_every_training_config_is_written_for_rerunning(tiny_out: Path):
+    configs = sorted((tiny_out / "configs").glob("*.yaml"))
+    runs = sorted(p.parent.name for p in (tiny_out / "runs").glob("*/done.json"))
+    assert [c.stem for c in configs] == runs
+
+
+def test_unknown_names_are_refused_with_the_known_ones(capsys: pytest.CaptureFixture):
+    with pytest.raises(SystemExit):
+        main(["experiment", "main-tabel", "--preset", "tiny"])
+    assert "main-table" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["experiment", "main-table", "--preset", "huge"])
+    assert "tiny, small, paper" in capsys.readouterr().err
+
+
+def test_cells_are_mean_and_spread_over_seeds(tmp_path: Path):
+    ws = Workspace(tmp_path, get_preset("tiny"))
+    for seed, value in ((0, 1.0), (1, 2.0), (2, 4.0)):
+        results = {"models": {"MA2T": {"attacks": {"pgd_linf": {"metrics": {PLAN: value}}}}}}
+        path = ws.evals / f"job_s{seed}" / "results.json"
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps(results))
+    spec = TableSpec(
+        "t", ["pgd_linf"], ["MA2T"],
+        {("pgd_linf", "MA2T"): [(f"job_s{s}", "MA2T", "pgd_linf") for s in range(3)]},
+    )  # fmt: skip
+    cell = table_values(ResultsCache(ws), spec)["pgd_linf"]["MA2T"]
+    assert cell["mean"] == pytest.approx(7 / 3)
+    assert cell["std"] == pytest.approx(
+        ((1 - 7 / 3) ** 2 + (2 - 7 / 3) ** 2 + (4 - 7 / 3) ** 2) ** 0.5 / 2**0.5
+    )
+    assert "| pgd_linf | 2.33 ± 1.53 |" in render(spec, {"pgd_linf": {"MA2T": cell}})
