@@ -111,8 +111,11 @@ def vanilla_job(model: str, seed: int, preset: Preset, quick: bool = False) -> T
 def finetune_job(
     method: str, model: str, seed: int, preset: Preset, suffix: str = "", **edits
 ) -> TrainJob:
-    """A fine-tune of the seed's vanilla run (``vanilla_ft``: the same schedule, clean)."""
+    """A fine-tune of the seed's vanilla run; ``vanilla_ft`` is the clean control, with the
+    adversarial fine-tunes' schedule and optimizer settings, so only the noise differs."""
     base = "vanilla" if method == "vanilla_ft" else method
+    if method == "vanilla_ft":
+        edits.setdefault("optimizer", finetune_optimizer(model))
     return TrainJob(
         f"{method}_{model}_s{seed}{suffix}",
         base,
@@ -128,6 +131,12 @@ def ma2t_points(model: str) -> dict[str, dict]:
     """The default MA2T budgets of ``model``, from ``configs/ma2t_<model>.yaml``."""
     cfg = yaml.safe_load((CONFIGS / f"ma2t_{model}.yaml").read_text())
     return {k: dict(v) for k, v in cfg["model"]["adversary"]["points"].items()}
+
+
+def finetune_optimizer(model: str) -> dict[str, float]:
+    """``lr``, ``weight_decay`` and ``warmup_steps`` of ``configs/ma2t_<model>.yaml``."""
+    cfg = yaml.safe_load((CONFIGS / f"ma2t_{model}.yaml").read_text())["model"]
+    return {k: cfg[k] for k in ("lr", "weight_decay", "warmup_steps")}
 
 
 def method_jobs(model: str, seed: int, preset: Preset) -> dict[str, TrainJob]:

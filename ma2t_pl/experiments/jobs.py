@@ -118,7 +118,8 @@ class TrainJob:
 
     ``points`` replaces the adversary's budgets (``{point: {norm, eps, ...}}``), ``objective``
     its objective, ``dwaa`` updates the DWAA callback's arguments, ``freeze`` lists module
-    prefixes not to train, ``every_epoch`` keeps a checkpoint per epoch (``job@epoch-NN``).
+    prefixes not to train, ``every_epoch`` keeps a checkpoint per epoch (``job@epoch-NN``),
+    ``optimizer`` overrides ``lr``/``weight_decay``/``warmup_steps`` of the model section.
     """
 
     name: str
@@ -132,6 +133,7 @@ class TrainJob:
     dwaa: Mapping[str, Any] = field(default_factory=dict)
     freeze: Sequence[str] = ()
     every_epoch: bool = False
+    optimizer: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def base_config(self) -> Path:
@@ -182,6 +184,7 @@ class TrainJob:
         )
         if self.freeze:
             model["freeze"] = list(self.freeze)
+        model.update(self.optimizer)
         adversary = model.get("adversary")
         if (self.points is not None or self.objective is not None) and adversary is None:
             raise ValueError(f"job {self.name}: {self.base_config.name} trains without noise")
