@@ -129,3 +129,12 @@ def test_cells_are_mean_and_spread_over_seeds(tmp_path: Path):
         ((1 - 7 / 3) ** 2 + (2 - 7 / 3) ** 2 + (4 - 7 / 3) ** 2) ** 0.5 / 2**0.5
     )
     assert "| pgd_linf | 2.33 ± 1.53 |" in render(spec, {"pgd_linf": {"MA2T": cell}})
+
+
+def test_report_only_tabulates_what_is_done_and_runs_nothing(tmp_path: Path):
+    out = tmp_path / "empty"
+    main(["experiment", "main-table", "--preset", "tiny", "--out", str(out), "--report-only"])
+    assert not (out / "runs").exists()
+    table = tables_of(out, "main-table")[0]
+    assert all(cell["mean"] is None for row in table["values"].values() for cell in row.values())
+    assert "| fgsm | - | - |" in (out / "main-table" / "tables.md").read_text()

@@ -32,7 +32,7 @@ import yaml
 
 from ma2t_pl.evaluation.runner import parse_attacks
 from ma2t_pl.experiments.jobs import CONFIGS, EvalJob, Job, TrainJob, TransferJob
-from ma2t_pl.experiments.presets import Preset
+from ma2t_pl.experiments.presets import Preset, Schedule
 
 WHITE_BOX = "clean,fgsm,mifgsm,pgd_l1,pgd_l2,pgd_linf,autoattack"
 TRANSFER_ATTACKS = "fgsm,mifgsm,pgd_l1,pgd_l2,pgd_linf"
@@ -283,7 +283,7 @@ def epochs(preset: Preset) -> Experiment:
         vanilla = vanilla_job(model, seed, preset)
         run = finetune_job(
             "ma2t", model, seed, preset, suffix=f"_epochs{preset.max_epochs}",
-            schedule=type(preset.finetune)(preset.max_epochs, preset.finetune.train_batches),
+            schedule=Schedule(preset.max_epochs, preset.finetune.train_batches),
             every_epoch=True,
         )  # fmt: skip
         checkpoints = {"0": vanilla.name}

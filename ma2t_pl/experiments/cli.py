@@ -5,7 +5,7 @@ needs, evaluates it and writes ``experiments/small/main-table/tables.md`` (and `
 a ``report/`` folder with the figures). Run it again and finished steps are skipped; an
 interrupted training continues from its last checkpoint. Several experiments (or ``all``) share
 one output folder and reuse each other's runs. ``--dry-run`` lists the steps and whether each
-is done. ``--devices``/``--num-nodes`` go to every Trainer, so under ``srun`` the same command
+is done; ``--report-only`` writes the tables of what is finished so far. ``--devices``/``--num-nodes`` go to every Trainer, so under ``srun`` the same command
 trains with DDP.
 """
 
@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 from typing import Any
+
+from lightning.fabric.utilities.rank_zero import rank_zero_only
 
 from ma2t_pl.experiments.catalogue import EXPERIMENTS, get_experiment, workspace_root
 from ma2t_pl.experiments.jobs import (
@@ -39,6 +41,9 @@ def experiment_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", default="1", help="devices per node for every run")
     p.add_argument("--num-nodes", type=int, default=1)
     p.add_argument("--dry-run", action="store_true", help="list the steps, run nothing")
+    p.add_argument(
+        "--report-only", action="store_true", help="tables of the finished steps, run nothing"
+    )
     p.add_argument("--list", action="store_true", help="list the experiments and presets")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -74,8 +79,9 @@ def experiment_main(args: list[str]) -> dict[str, Any]:
 
     written = {}
     for exp in experiments:
-        records = run_jobs(exp.jobs, ws)
-        if not records:  # ranks other than 0 write nothing
+        run = finished_records if ns.report_only else run_jobs
+        records = run(exp.jobs, ws)
+        if rank_zero_only.rank != 0:  # the other ranks write nothing
             continue
         path = write_experiment_report(exp, ws, records)
         figures = write_figures(exp.jobs, ws, path.parent / "report")
@@ -85,13 +91,32 @@ def experiment_main(args: list[str]) -> dict[str, Any]:
     return written
 
 
+def finished_records(jobs: list[Any], ws: Workspace) -> dict[str, dict[str, Any]]:
+    """The records of the jobs that are done (missing cells of the others print as ``-``)."""
+    import json
+
+    return {
+        name: json.loads(job.done_file(ws).read_text())
+        for name, job in unique_jobs(jobs).items()
+        if job.done_file(ws).exists()
+    }
+
+
 def write_figures(jobs: list[Any], ws: Workspace, out: Path) -> list[Path]:
     """The report's tables and figures over the experiment's results (DWAA from its runs)."""
     from ma2t_pl.evaluation.report import write_report
 
     unique = unique_jobs(jobs).values()
-    results = [j.done_file(ws) for j in unique if isinstance(j, EvalJob | TransferJob)]
-    runs = [ws.runs / j.name for j in unique if isinstance(j, TrainJob) and j.method == "ma2t"]
+    results = [
+        j.done_file(ws)
+        for j in unique
+        if isinstance(j, EvalJob | TransferJob) and j.done_file(ws).exists()
+    ]
+    runs = [
+        ws.runs / j.name
+        for j in unique
+        if isinstance(j, TrainJob) and j.method == "ma2t" and j.done_file(ws).exists()
+    ]
     if not results:
         return []
     out.mkdir(parents=True, exist_ok=True)
