@@ -530,20 +530,37 @@ def _transfer(
         same = configured is not None and recorded and import_class(recorded) is configured
         model = load_model(ckpt, recorded, init_args if same else None)
         root = Path(work_dir) / "transfer" / source
+        own, transferred = transfer_attacks(
+            model, models, datamodule, image_specs, settings, run, root
+        )
         results["sources"][source] = {
             "checkpoint": str(ckpt),
             "model_class": _class_path(model),
-            "attacks": evaluate_model(model, datamodule, image_specs, settings, run, root),
+            "attacks": own,
         }
-        stored = [
-            AttackSpec(s.label, "transfer", s.label, store=root / s.label) for s in image_specs
-        ]
-        for target, target_model in models.items():
-            attacks = evaluate_model(target_model, datamodule, stored, settings, run)
-            results["models"][target]["transfer"][source] = {
-                "attacks": attacks,
-                "strongest": strongest(attacks),
-            }
+        for target, entry in transferred.items():
+            results["models"][target]["transfer"][source] = entry
+
+
+def transfer_attacks(
+    source: EndToEndModel,
+    targets: Mapping[str, EndToEndModel],
+    datamodule: Any,
+    image_specs: Sequence[AttackSpec],
+    settings: AttackSettings,
+    run: EvaluationRun,
+    root: Path,
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """Black box: the image attacks run on ``source`` and stored under ``root``, then applied to
+    every target. Returns the source's own results and, per target, ``{"attacks",
+    "strongest"}`` (the transferred attack that did the most damage)."""
+    own = evaluate_model(source, datamodule, image_specs, settings, run, root)
+    stored = [AttackSpec(s.label, "transfer", s.label, store=root / s.label) for s in image_specs]
+    transferred = {}
+    for name, model in targets.items():
+        attacks = evaluate_model(model, datamodule, stored, settings, run)
+        transferred[name] = {"attacks": attacks, "strongest": strongest(attacks)}
+    return own, transferred
 
 
 def _sanity(

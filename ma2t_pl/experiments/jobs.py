@@ -293,8 +293,7 @@ class TransferJob:
 
     def run(self, ws: Workspace) -> dict[str, Any]:
         from ma2t_pl.evaluation.report import write_tables
-        from ma2t_pl.evaluation.runner import AttackSpec, evaluate_model, load_model, parse_attacks
-        from ma2t_pl.evaluation.transfer import strongest
+        from ma2t_pl.evaluation.runner import load_model, parse_attacks, transfer_attacks
 
         out = ws.evals / self.name
         specs = [s for s in parse_attacks(self.attacks) if s.kind == "image"]
@@ -324,21 +323,16 @@ class TransferJob:
             }
         for source, (arch, ref) in self.sources.items():
             model = load_model(ws.checkpoint(ref), *ws.model_section(arch))
-            store = out / "store" / source
+            own, transferred = transfer_attacks(
+                model, targets, dm, specs, settings, run, out / "store" / source
+            )
             results["sources"][source] = {
                 "checkpoint": str(ws.checkpoint(ref)),
                 "architecture": arch,
-                "attacks": evaluate_model(model, dm, specs, settings, run, store),
+                "attacks": own,
             }
-            stored = [
-                AttackSpec(s.label, "transfer", s.label, store=store / s.label) for s in specs
-            ]
-            for label, target in targets.items():
-                attacks = evaluate_model(target, dm, stored, settings, run)
-                results["models"][label]["transfer"][source] = {
-                    "attacks": attacks,
-                    "strongest": strongest(attacks),
-                }
+            for label, entry in transferred.items():
+                results["models"][label]["transfer"][source] = entry
         results["wall_s"] = round(time.perf_counter() - start, 1)
         if rank_zero_only.rank == 0:
             write_tables(results, out)
