@@ -13,7 +13,13 @@ import torch
 from ma2t_pl.cli import main
 from ma2t_pl.experiments import EXPERIMENTS, Workspace, get_experiment, get_preset
 from ma2t_pl.experiments.catalogue import BASELINES, TableSpec
-from ma2t_pl.experiments.tables import ResultsCache, render, table_values
+from ma2t_pl.experiments.tables import (
+    ResultsCache,
+    paired_differences,
+    render,
+    render_differences,
+    table_values,
+)
 
 PLAN = "plan_l2_at_avg"
 
@@ -138,3 +144,27 @@ def test_report_only_tabulates_what_is_done_and_runs_nothing(tmp_path: Path):
     table = tables_of(out, "main-table")[0]
     assert all(cell["mean"] is None for row in table["values"].values() for cell in row.values())
     assert "| fgsm | - | - |" in (out / "main-table" / "tables.md").read_text()
+
+
+def test_paired_differences_pair_each_sample_with_the_reference(tmp_path: Path):
+    ws = Workspace(tmp_path, get_preset("tiny"))
+    per_sample = {"MA2T": [1.0, 2.0, 3.0, 6.0], "Pinf": [1.5, 2.0, 4.0, 6.5], "Odd": [1.0, 2.0]}
+    for label, values in per_sample.items():
+        entry = {"metrics": {PLAN: statistics.fmean(values)}, "plan_l2_per_sample": values}
+        path = ws.evals / f"white_{label}" / "results.json"
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps({"models": {label: {"attacks": {"pgd_linf": entry}}}}))
+    spec = TableSpec(
+        "t", ["pgd_linf"], list(per_sample),
+        {("pgd_linf", k): [(f"white_{k}", k, "pgd_linf")] for k in per_sample},
+        reference_column="MA2T",
+    )  # fmt: skip
+    diffs = paired_differences(ResultsCache(ws), spec)["pgd_linf"]
+    assert diffs["MA2T"] is None  # the reference itself
+    # Pinf - MA2T per sample: 0.5, 0, 1, 0.5 -> mean 0.5, stdev sqrt(1/6), se stdev / 2
+    assert diffs["Pinf"]["mean"] == pytest.approx(0.5)
+    assert diffs["Pinf"]["se"] == pytest.approx((1 / 6) ** 0.5 / 2)
+    assert diffs["Pinf"]["n"] == 4
+    assert diffs["Odd"] == {"mean": None, "se": None, "n": 0}  # other samples: never paired
+    text = render_differences(spec, {"pgd_linf": diffs})
+    assert "| pgd_linf | ref | +0.50 ± 0.20* | - |" in text

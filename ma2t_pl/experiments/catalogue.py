@@ -88,7 +88,9 @@ class TableSpec:
     """A table: ``rows`` x ``columns``; each cell reads ``metric`` of an attack in a results file.
 
     ``cells[(row, column)] = (eval job, checkpoint label, attack label)``; cells of several seeds
-    are listed under the same key and reported as mean and spread.
+    are listed under the same key and reported as mean and spread. ``reference_row`` (compare
+    each cell with that row's cell in its column) or ``reference_column`` (with that column's
+    cell in its row) adds a table of paired per-sample differences to the reference.
     """
 
     title: str
@@ -99,6 +101,8 @@ class TableSpec:
     transfer: bool = False
     note: str = ""
     averages: dict[str, list[str]] = field(default_factory=dict)
+    reference_row: str = ""
+    reference_column: str = ""
 
 
 # ------------------------------------------------------------------------------ job builders
@@ -234,6 +238,7 @@ def main_table(preset: Preset) -> Experiment:
                 headers,
                 white,
                 averages=averages,
+                reference_column="MA2T",
             )  # fmt: skip
         )
         tables.append(
@@ -297,7 +302,7 @@ def epochs(preset: Preset) -> Experiment:
                 cells.setdefault((attack, c), []).append((ev.name, c, attack))
     table = TableSpec(
         f"Planning L2 avg (m) of {model} after e epochs of MA2T fine-tuning",
-        ["pgd_linf", "clean"], columns, cells,
+        ["pgd_linf", "clean"], columns, cells, reference_column=str(preset.finetune.epochs),
     )  # fmt: skip
     return Experiment("epochs", jobs, [table])
 
@@ -339,7 +344,7 @@ def budgets(preset: Preset) -> Experiment:
     table = TableSpec(
         f"Planning L2 avg (m) of {model} under PGD-linf, one point's training budget scaled "
         "(x1 = the default budget, x0 = no noise at that point)",
-        list(default), columns, cells,
+        list(default), columns, cells, reference_column="x1",
         note="default budgets: " + ", ".join(f"{k} {v['eps']:g}" for k, v in default.items()),
     )  # fmt: skip
     return Experiment("budgets", jobs, [table])
@@ -371,7 +376,7 @@ def points(preset: Preset) -> Experiment:
     table = TableSpec(
         f"Planning L2 avg (m) of {model} under PGD-linf: noise only at a point (w/) or at all "
         "but that point (w/o)",
-        [*default, "all points"], columns, cells,
+        [*default, "all points"], columns, cells, reference_row="all points",
     )  # fmt: skip
     return Experiment("points", jobs, [table])
 
@@ -397,7 +402,10 @@ def _variants(
             for attack in ("clean", "pgd_linf"):
                 cells.setdefault((label, attack), []).append((ev.name, label, attack))
     rows = ["Vanilla", main_label, *variants]
-    table = TableSpec(f"{title} ({model}), planning L2 avg (m)", rows, ["clean", "pgd_linf"], cells)
+    table = TableSpec(
+        f"{title} ({model}), planning L2 avg (m)", rows, ["clean", "pgd_linf"], cells,
+        reference_row=main_label,
+    )  # fmt: skip
     return Experiment(name, jobs, [table])
 
 
@@ -440,9 +448,10 @@ def _robustness(name: str, preset: Preset, title: str, **attacks) -> Experiment:
         for row in rows:
             for col in columns:
                 cells.setdefault((row, col), []).append((ev.name, row, col))
-    return Experiment(
-        name, jobs, [TableSpec(f"{title} ({model}), planning L2 avg (m)", rows, columns, cells)]
+    table = TableSpec(
+        f"{title} ({model}), planning L2 avg (m)", rows, columns, cells, reference_row="MA2T"
     )
+    return Experiment(name, jobs, [table])
 
 
 def corruptions(preset: Preset) -> Experiment:

@@ -5,6 +5,13 @@ results file (an eval job), the checkpoint label in it and the attack label; the
 mean over seeds, with the sample standard deviation when there are several. Transfer cells read
 the strongest transferred attack and name it. Missing values print as ``-``; nothing is
 interpolated.
+
+A table with a reference row or column also gets a table of paired differences: every
+checkpoint of a table is evaluated on the same val samples in the same order, so the per-sample
+planning L2 (mean over the valid waypoints, ``plan_l2_per_sample`` of the results) of a cell and
+of its reference pair up, and ``mean(x_i - r_i) ± stdev(x_i - r_i) / sqrt(n)`` says whether a
+difference is resolved by these samples (pooled over seeds). It does not include the spread
+between training seeds; only several seeds show that.
 """
 
 from __future__ import annotations
@@ -71,6 +78,87 @@ def table_values(cache: ResultsCache, spec: TableSpec) -> dict[str, dict[str, di
     return values
 
 
+def per_sample(cache: ResultsCache, job: str, label: str, attack: str) -> list[float] | None:
+    """One seed's per-sample planning L2 of a (non-transfer) cell, or None when not evaluated."""
+    results = cache.get(job)
+    if results is None or label not in results["models"]:
+        return None
+    entry = results["models"][label]["attacks"].get(attack)
+    return None if entry is None else entry.get("plan_l2_per_sample")
+
+
+def reference_of(spec: TableSpec, row: str, col: str) -> tuple[str, str] | None:
+    """The reference cell a cell is compared with (None: the cell is a reference itself)."""
+    if spec.reference_row:
+        return None if row == spec.reference_row else (spec.reference_row, col)
+    if spec.reference_column:
+        return None if col == spec.reference_column else (row, spec.reference_column)
+    return None
+
+
+def paired_differences(
+    cache: ResultsCache, spec: TableSpec
+) -> dict[str, dict[str, dict[str, Any] | None]]:
+    """``diff[row][col] = {"mean", "se", "n"}`` against the reference (None for the reference).
+
+    Seeds pair with the same seed's reference; a seed whose two cells differ in sample count
+    (not the same val samples) is left out rather than paired wrongly.
+    """
+    diffs: dict[str, dict[str, dict[str, Any] | None]] = {}
+    for row in spec.rows:
+        diffs[row] = {}
+        for col in spec.columns:
+            ref = reference_of(spec, row, col)
+            if ref is None:
+                diffs[row][col] = None
+                continue
+            pooled: list[float] = []
+            cell_sources = spec.cells.get((row, col), [])
+            ref_sources = spec.cells.get(ref, [])
+            for src, ref_src in zip(cell_sources, ref_sources, strict=False):
+                x, r = per_sample(cache, *src), per_sample(cache, *ref_src)
+                if x and r and len(x) == len(r):
+                    pooled += [a - b for a, b in zip(x, r, strict=True)]
+            diffs[row][col] = {
+                "mean": statistics.fmean(pooled) if pooled else None,
+                "se": statistics.stdev(pooled) / math.sqrt(len(pooled))
+                if len(pooled) > 1
+                else None,
+                "n": len(pooled),
+            }
+    return diffs
+
+
+def fmt_difference(cell: Mapping[str, Any] | None) -> str:
+    """``+0.05 ± 0.02`` (m); ``*`` marks a difference larger than two standard errors."""
+    if cell is None:
+        return "ref"
+    if cell["mean"] is None:
+        return "-"
+    if cell["se"] is None:
+        return f"{cell['mean']:+.2f}"
+    mark = "*" if abs(cell["mean"]) > 2 * cell["se"] else ""
+    return f"{cell['mean']:+.2f} ± {cell['se']:.2f}{mark}"
+
+
+def render_differences(spec: TableSpec, diffs: Mapping[str, Mapping[str, Any]]) -> str:
+    reference = spec.reference_row or spec.reference_column
+    n = max((c["n"] for row in diffs.values() for c in row.values() if c), default=0)
+    lines = [
+        f"#### Paired difference to {reference} (m): {spec.title}",
+        "",
+        f"Per-sample planning L2 minus the reference's on the same samples (n = {n}), "
+        "mean ± standard error; * = more than two standard errors from 0.",
+        "",
+        "| | " + " | ".join(spec.columns) + " |",
+        "|---" * (len(spec.columns) + 1) + "|",
+    ]
+    for row in spec.rows:
+        cells = [fmt_difference(diffs[row][c]) for c in spec.columns]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def summarise(numbers: list[float], strongest: list[str]) -> dict[str, Any]:
     return {
         "mean": statistics.fmean(numbers) if numbers else None,
@@ -123,8 +211,12 @@ def experiment_report(
     markdown = [f"# {exp.name} (preset {ws.preset.name}, seeds {list(ws.preset.seeds)})", ""]
     for spec in exp.tables:
         values = table_values(cache, spec)
-        tables.append({"title": spec.title, "metric": spec.metric, "values": values})
+        table: dict[str, Any] = {"title": spec.title, "metric": spec.metric, "values": values}
         markdown.append(render(spec, values))
+        if (spec.reference_row or spec.reference_column) and not spec.transfer:
+            table["paired_differences"] = diffs = paired_differences(cache, spec)
+            markdown.append(render_differences(spec, diffs))
+        tables.append(table)
     timing = [{"job": name, "wall_s": r.get("wall_s")} for name, r in records.items()]
     markdown += ["### Wall time per job (s)", "", "| job | wall s |", "|---|---|"]
     markdown += [f"| {t['job']} | {t['wall_s']} |" for t in timing]
