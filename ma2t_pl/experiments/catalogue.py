@@ -63,7 +63,7 @@ FREEZE_GROUPS: dict[str, dict[str, tuple[str, ...]]] = {
         ),
     },
     "vad_mini": {
-        "det": ("det_decoder", "det_head"),
+        "det": ("det_queries", "det_head"),
         "map": ("map_decoder", "map_cls", "map_pts", "map_seg_head"),
         "motion": ("motion",),
         "plan": (

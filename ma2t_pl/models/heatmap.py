@@ -114,11 +114,11 @@ class HeatmapQueries(nn.Module):
         self.cross_attn = nn.ModuleList(CrossAttention(dim) for _ in range(layers))
 
     def forward(
-        self, bev: Tensor, tokens: Tensor, extra: Tensor
+        self, bev: Tensor, tokens: Tensor, extra: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """``(heat logits [B, K, R, C], queries [B, Q + E, D], peak xy [B, Q, 2], scores, labels)``.
 
-        ``extra [B, E, D]`` queries (the ego query) ride along after the peak queries.
+        ``extra [B, E, D]`` queries (UniAD's ego query) ride along after the peak queries.
         """
 
         heat = self.heat(bev)
@@ -126,7 +126,8 @@ class HeatmapQueries(nn.Module):
         peak_xy = self.cells[index]  # [B, Q, 2]
         feat = tokens.gather(1, index.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
         x = feat + self.pos(grid_to_unit(peak_xy, self.grid)) + self.cls_embed(labels)
-        x = torch.cat([x, extra], dim=1)
+        if extra is not None:
+            x = torch.cat([x, extra], dim=1)
         for sa, ca in zip(self.self_attn, self.cross_attn, strict=True):
             x = ca(sa(x), tokens)
         return heat, x, peak_xy, scores, labels

@@ -113,36 +113,6 @@ def decode_boxes(code: Tensor) -> Tensor:
     return torch.cat([code[..., :3], size, yaw, code[..., 8:10]], dim=-1)
 
 
-class DetectionHead(nn.Module):
-    """Class logits (classes + no-object last) and box code per query.
-
-    The box centre is a learned per-query reference point on the grid moved by a predicted offset
-    in logit space, so queries start spread over the BEV instead of piled at the origin.
-    """
-
-    def __init__(self, num_queries: int, dim: int, num_classes: int, grid: BEVGrid) -> None:
-        super().__init__()
-        self.grid = grid
-        self.cls = mlp(dim, dim, num_classes + 1)
-        self.reg = mlp(dim, dim, 10)
-        self.ref = nn.Parameter(torch.logit(torch.rand(num_queries, 2) * 0.9 + 0.05))
-
-    def forward(self, queries: Tensor) -> tuple[Tensor, Tensor]:
-        """``(logits [B, Q, K+1], code [B, Q, 10])`` with the centre in metres."""
-
-        raw = self.reg(queries)
-        xy = unit_to_grid(torch.sigmoid(self.ref + raw[..., :2]), self.grid)
-        return self.cls(queries), torch.cat([xy, raw[..., 2:]], dim=-1)
-
-
-def detection_outputs(logits: Tensor, code: Tensor) -> dict[str, Tensor]:
-    """The contract's ``det_boxes``, ``det_scores`` and ``det_labels`` from the head's outputs."""
-
-    probs = logits.softmax(-1)[..., :-1]
-    scores, labels = probs.max(-1)
-    return {"det_boxes": decode_boxes(code), "det_scores": scores, "det_labels": labels}
-
-
 class DenseHead(nn.Module):
     """BEV features ``[B, D, r, c]`` -> logits ``[B, K, R, C]`` at the target grid's size."""
 

@@ -21,6 +21,8 @@ COLLISION_MARGINS: tuple[float, ...] = (0.0, 0.5, 1.0)
 COLLISION_WEIGHTS: tuple[float, ...] = (2.5, 1.0, 0.25)
 # Box-code L1 weights (x, y, z, log w, log l, log h, sin, cos, vx, vy), as DETR3D's code_weights.
 BOX_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+# DETR3D's weights but velocity at full weight: the mini models' Motion extrapolates it.
+VELOCITY_BOX_CODE_WEIGHTS: tuple[float, ...] = (1.0,) * 10
 
 
 def _zero(*preds: Tensor) -> Tensor:

@@ -44,6 +44,7 @@ from ma2t_pl.models.layers import (
     standardise,
 )
 from ma2t_pl.models.losses import (
+    VELOCITY_BOX_CODE_WEIGHTS,
     detection_set_loss,
     dice_bce_loss,
     has_targets,
@@ -52,9 +53,6 @@ from ma2t_pl.models.losses import (
     wta_trajectory_loss,
 )
 from ma2t_pl.models.matching import match_detections
-
-# Box-code L1 weights: DETR3D's, but velocity at full weight since Motion extrapolates it.
-VELOCITY_BOX_CODE_WEIGHTS: tuple[float, ...] = (1.0,) * 10
 
 UNIAD_TARGET_KEYS: tuple[str, ...] = (
     "gt_boxes",

@@ -29,21 +29,27 @@ from datamodules.spec import (
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
 from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder
+from ma2t_pl.models.heatmap import (
+    HeatmapQueries,
+    PeakBoxHead,
+    centre_heatmap_targets,
+    focal_heatmap_loss,
+)
 from ma2t_pl.models.layers import (
     CrossAttention,
     DenseHead,
-    DetectionHead,
     MotionDecoder,
     QueryDecoder,
     bev_tokens,
     checked_command,
-    detection_outputs,
+    decode_boxes,
     grid_to_unit,
     mlp,
     standardise,
     unit_to_grid,
 )
 from ma2t_pl.models.losses import (
+    VELOCITY_BOX_CODE_WEIGHTS,
     detection_set_loss,
     dice_bce_loss,
     gather_matched,
@@ -74,13 +80,19 @@ VAD_TARGET_KEYS: tuple[str, ...] = (
 class VADMini(EndToEndModel):
     """Vectorized detection, map, motion and planning on geometric BEV features.
 
-    * Det: ``num_queries`` agent queries against BEV tokens; Hungarian-matched CE + box L1.
+    * Det: ``num_queries`` agent queries seeded at the peaks of a per-class BEV centre heatmap
+      (focal loss), refined against BEV tokens; Hungarian-matched CE + box L1 (centre as an
+      offset from the peak, velocity at full weight). VAD learns its queries from scratch
+      (DETR); a set detector of learned queries did not converge in the CPU budget (mAP 0.006
+      after 10 epochs), heatmap seeding (TransFusion, as in UniAD-mini) does. Reported score
+      and class are the peak's.
     * Map: ``num_map_queries`` vector queries, each a polyline of MAP_VECTOR_POINTS points (grid
       units in the loss, metres in the outputs) and a class over MAP_VECTOR_CLASSES +
       no-object; Hungarian on direction-free point L1 + class cost, loss CE + point L1. An
       auxiliary dense BEV head adds ``map_seg`` (dice + BCE over MAP_CLASSES) so the map IoU
       metric applies to VAD-mini too; it is an addition to VAD, reading BEV only.
-    * Motion: agent queries attend to each other and to the map queries; 6 modes x 12 steps,
+    * Motion: agent queries attend to each other and to the map queries; 6 modes x 12 steps as
+      residuals on the constant-velocity extrapolation of the detected centre and velocity,
       winner-takes-all on GT-matched queries.
     * Plan: an ego query (learned + ego-status embedding) attends to the agents' motion queries
       (max over modes), then to the map queries, and outputs a 6-step trajectory per command
@@ -115,8 +127,9 @@ class VADMini(EndToEndModel):
         self.backbone = ImageBackbone(dim)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
         # det
-        self.det_decoder = QueryDecoder(num_queries, dim, layers=2)
-        self.det_head = DetectionHead(num_queries, dim, len(DETECTION_CLASSES), grid)
+        classes = len(DETECTION_CLASSES)
+        self.det_queries = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), 2)
+        self.det_head = PeakBoxHead(dim, classes)
         # map
         self.map_decoder = QueryDecoder(num_map_queries, dim, layers=2)
         self.map_cls = mlp(dim, dim, len(MAP_VECTOR_CLASSES) + 1)
@@ -139,9 +152,9 @@ class VADMini(EndToEndModel):
         b = img.shape[0]
         out: dict[str, Any] = {}
 
-        det_q = self.det_decoder(tokens)
-        logits, code = self.det_head(det_q)
-        out.update(detection_outputs(logits, code))
+        heat, det_q, peak_xy, scores, labels = self.det_queries(bev, tokens)
+        logits, code = self.det_head(det_q, peak_xy)
+        out.update(det_boxes=decode_boxes(code), det_scores=scores, det_labels=labels)
 
         map_q = self.map_decoder(tokens)
         map_logits = self.map_cls(map_q)
@@ -154,7 +167,7 @@ class VADMini(EndToEndModel):
 
         agents = self.inject("det", standardise(det_q))
         map_ctx = self.inject("map", standardise(map_q))
-        mode_q, trajs, mode_scores = self.motion(agents, code[..., :2], [map_ctx])
+        mode_q, trajs, mode_scores = self.motion(agents, code[..., :2], [map_ctx], code[..., 8:10])
         out["motion_trajs"] = trajs
         out["motion_scores"] = mode_scores
 
@@ -173,24 +186,32 @@ class VADMini(EndToEndModel):
 
         losses: dict[str, Tensor] = {}
         if has_targets(batch, VAD_TARGET_KEYS, type(self).__name__):
-            losses = self.losses(batch, out, logits, code, map_logits, map_unit)
+            losses = self.losses(batch, out, heat, logits, code, map_logits, map_unit)
         return ModelOutput(out, losses)
 
     def losses(
         self,
         batch: Mapping[str, Any],
         out: dict[str, Any],
+        heat: Tensor,
         logits: Tensor,
         code: Tensor,
         map_logits: Tensor,
         map_unit: Tensor,
     ) -> dict[str, Tensor]:
-        """One unweighted loss per module."""
+        """One unweighted loss per module; Det is the matched set loss plus the heatmap's."""
 
         matches = match_detections(
             logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
         )
-        det = detection_set_loss(logits, code, batch["gt_boxes"], batch["gt_labels"], matches)
+        det = detection_set_loss(
+            logits, code, batch["gt_boxes"], batch["gt_labels"], matches, VELOCITY_BOX_CODE_WEIGHTS
+        )
+        heat_gt = centre_heatmap_targets(
+            batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"], self.grid,
+            tuple(heat.shape[-2:]), heat.shape[1],
+        )  # fmt: skip
+        det = det + focal_heatmap_loss(heat, heat_gt)
 
         gt_unit = grid_to_unit(batch["map_vectors"], self.grid)
         map_matches = match_polylines(map_logits, map_unit, gt_unit, batch["map_vector_labels"])
