@@ -12,6 +12,12 @@ with at least one annotated future step, over its ``K`` modes:
 
 Results are means over matched agents; ``motion_matched`` is their number (an EPA-like count of
 how many agents the forecasts were judged on).
+
+``motion_cv_min_ade`` / ``motion_cv_min_fde`` are the same errors of the constant-velocity
+baseline on the same matched agents and steps: each agent's *true* current centre moved at its
+*true* current velocity, ``g_0 + v t`` (``gt_boxes[..., 0:2]`` and ``[..., 7:9]``, ``t = k /
+KEYFRAME_HZ``). It has neither the detector's localisation error nor its velocity error, so a
+forecaster that beats it on the same agents beats an oracle-fed baseline.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from datamodules.spec import KEYFRAME_HZ
 from ma2t_pl.metrics.inputs import field, same_batch
 from ma2t_pl.metrics.matching import greedy_center_match
 
@@ -58,7 +65,8 @@ class MotionMetric(Metric):
         ...          "agent_fut_traj": torch.zeros(1, 1, 12, 2), "agent_fut_mask": torch.ones(1, 1, 12)}
         >>> m.update(out, batch)
         >>> {k: float(v) for k, v in m.compute().items()}
-        {'motion_min_ade': 3.0, 'motion_min_fde': 3.0, 'motion_miss_rate': 1.0, 'motion_matched': 1.0}
+        {'motion_min_ade': 3.0, 'motion_min_fde': 3.0, 'motion_miss_rate': 1.0, \
+'motion_cv_min_ade': 0.0, 'motion_cv_min_fde': 0.0, 'motion_matched': 1.0}
     """
 
     higher_is_better = False
@@ -78,7 +86,7 @@ class MotionMetric(Metric):
         self.score_threshold = score_threshold
         self.match_distance = match_distance
         self.miss_threshold = miss_threshold
-        for name in ("ade_sum", "fde_sum", "miss_sum", "count"):
+        for name in ("ade_sum", "fde_sum", "miss_sum", "cv_ade_sum", "cv_fde_sum", "count"):
             self.add_state(name, default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, outputs: dict[str, Any], batch: dict[str, Any]) -> None:
@@ -122,6 +130,12 @@ class MotionMetric(Metric):
         if not judged.any():
             return
         ade, fde = min_displacement_errors(pred[judged], gt[judged], mask[judged])
+        now = gt_boxes.flatten(0, 1)[gt_index][judged].float()
+        t = torch.arange(1, gt.shape[1] + 1, device=now.device, dtype=now.dtype) / KEYFRAME_HZ
+        cv = now[:, None, None, 0:2] + now[:, None, None, 7:9] * t[:, None]  # [M, 1, T, 2]
+        cv_ade, cv_fde = min_displacement_errors(cv, gt[judged], mask[judged])
+        self.cv_ade_sum += cv_ade.sum().to(self.cv_ade_sum.dtype)
+        self.cv_fde_sum += cv_fde.sum().to(self.cv_fde_sum.dtype)
         self.ade_sum += ade.sum().to(self.ade_sum.dtype)
         self.fde_sum += fde.sum().to(self.fde_sum.dtype)
         self.miss_sum += (fde > self.miss_threshold).sum().to(self.miss_sum.dtype)
@@ -132,5 +146,7 @@ class MotionMetric(Metric):
             "motion_min_ade": (self.ade_sum / self.count).float(),
             "motion_min_fde": (self.fde_sum / self.count).float(),
             "motion_miss_rate": (self.miss_sum / self.count).float(),
+            "motion_cv_min_ade": (self.cv_ade_sum / self.count).float(),
+            "motion_cv_min_fde": (self.cv_fde_sum / self.count).float(),
             "motion_matched": self.count.float(),
         }

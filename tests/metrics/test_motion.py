@@ -11,7 +11,8 @@ def _scene():
     batch["gt_labels"][0] = torch.tensor([0, 5, 0])  # car, pedestrian, car
     batch["gt_boxes"][0, :, 0] = torch.tensor([0.0, 10.0, -10.0])
     fut = batch["agent_fut_traj"][0]
-    fut[0, :, 1] = steps  # car 0 drives along +y
+    fut[0, :, 1] = steps  # car 0 drives along +y at 2 m/s ...
+    batch["gt_boxes"][0, 0, 7:9] = torch.tensor([0.0, 1.0])  # ... but its velocity says 1 m/s
     fut[1, :, 0] = 10.0  # pedestrian stands at (10, 0) ...
     batch["agent_fut_mask"][0, 1, 4:] = 0.0  # ... annotated for 4 steps only
     fut[2, :, 0] = -10.0
@@ -43,6 +44,10 @@ def test_matched_agents_only_with_masked_steps():
     assert res["motion_min_ade"] == pytest.approx((0.25 + 3.0) / 2)
     assert res["motion_min_fde"] == pytest.approx((1.0 + 3.0) / 2)
     assert res["motion_miss_rate"] == pytest.approx(0.5)
+    # constant velocity on the same two agents: the car falls 0.5 m behind per step (ADE 3.25,
+    # FDE 6); the standing pedestrian (velocity 0) is exact
+    assert res["motion_cv_min_ade"] == pytest.approx((3.25 + 0.0) / 2)
+    assert res["motion_cv_min_fde"] == pytest.approx((6.0 + 0.0) / 2)
 
 
 def test_score_threshold_is_configurable():
