@@ -273,6 +273,7 @@ class DWAA(pl.Callback):
         # run pushes its restored weights here.
         self.start(tuple(pl_module.module_names))
         self._push(pl_module)
+        self._log(trainer)  # the starting weights: the weight figure begins at the first step
 
     def on_train_batch_end(
         self,
@@ -290,12 +291,15 @@ class DWAA(pl.Callback):
 
         if self.observe(trainer.global_step, losses, reduce):
             self._push(pl_module)
-            metrics = {f"dwaa/w_{name}": w for name, w in self.weights.items()}
-            for logger in trainer.loggers:
-                logger.log_metrics(metrics, step=trainer.global_step)
+            self._log(trainer)
 
     def _push(self, pl_module: pl.LightningModule) -> None:
         pl_module.loss_weights = dict(self.weights)
+
+    def _log(self, trainer: pl.Trainer) -> None:
+        metrics = {f"dwaa/w_{name}": w for name, w in self.weights.items()}
+        for logger in trainer.loggers:
+            logger.log_metrics(metrics, step=trainer.global_step)
 
     # -- checkpoint state -------------------------------------------------------------------
 

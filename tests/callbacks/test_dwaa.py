@@ -220,7 +220,9 @@ def test_cadence_follows_global_step_across_epochs(tmp_path):
     logged = (tmp_path / "metrics.csv").read_text().splitlines()
     header = logged[0].split(",")
     rows = [dict(zip(header, line.split(","), strict=True)) for line in logged[1:]]
-    assert [int(r["step"]) for r in rows if r.get("dwaa/w_a")] == [6, 9, 12]
+    logged_weights = [(int(r["step"]), float(r["dwaa/w_a"])) for r in rows if r.get("dwaa/w_a")]
+    assert [s for s, _ in logged_weights] == [0, 6, 9, 12]  # the start, then every update
+    assert logged_weights[0][1] == 1.0
 
 
 def test_gradient_accumulation_counts_optimizer_steps():
