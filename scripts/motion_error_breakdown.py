@@ -1,0 +1,114 @@
+"""Where a checkpoint's motion minADE comes from: localisation, velocity, or the forecast itself.
+
+On the matched detections that :class:`~ma2t_pl.metrics.motion.MotionMetric` judges (score >= 0.3,
+same class, centre within 2 m), over the val split, it prints the mean and median of:
+
+* ``min_ade`` / ``min_fde``: the model's forecasts (6 modes), as the metric computes them;
+* ``cv_oracle_ade`` / ``cv_oracle_fde``: constant velocity from the true centre at the true
+  velocity (the issue's trivial baseline, here on the same agents);
+* ``cv_detected_velocity_ade``: constant velocity from the true centre at the *detected* velocity;
+* ``min_ade_at_true_centre``: the model's forecasts moved by the localisation error, i.e. what
+  minADE would be with a perfect detector centre;
+* ``centre_error`` (m), ``velocity_error`` (m/s) of the detections, and the agents' true speed.
+
+A forecast that is worse than the oracle only through ``centre_error`` needs a better detector;
+one whose ``velocity_error`` is of the order of the true speed cannot see motion (one frame).
+
+    python scripts/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from datamodules.datamodule import NuScenesDataModule
+from datamodules.spec import KEYFRAME_HZ
+from ma2t_pl.checkpoints import load_model_weights
+from ma2t_pl.metrics.matching import greedy_center_match
+from ma2t_pl.metrics.motion import min_displacement_errors
+from ma2t_pl.models import UniADMini, VADMini
+
+MODELS = {"uniad_mini": UniADMini, "vad_mini": VADMini}
+
+
+def breakdown(
+    model: torch.nn.Module, batches, score_threshold: float = 0.3
+) -> dict[str, torch.Tensor]:
+    """Per matched agent errors, one ``[M]`` tensor per quantity (see the module docstring)."""
+    rows: dict[str, list[torch.Tensor]] = {}
+    with torch.no_grad():
+        for batch in batches:
+            out = model(batch).outputs
+            for b in range(batch["img"].shape[0]):
+                for name, value in _matched_errors(out, batch, b, score_threshold).items():
+                    rows.setdefault(name, []).append(value)
+    return {name: torch.cat(values) for name, values in rows.items()}
+
+
+def _matched_errors(out, batch, b: int, score_threshold: float) -> dict[str, torch.Tensor]:
+    keep = (out["det_scores"][b] >= score_threshold).nonzero().squeeze(1)
+    real = batch["agent_mask"][b].bool().nonzero().squeeze(1)
+    match = greedy_center_match(
+        out["det_boxes"][b, keep, :2], out["det_scores"][b, keep], out["det_labels"][b, keep],
+        batch["gt_boxes"][b, real, :2], batch["gt_labels"][b, real], 2.0,
+    )  # fmt: skip
+    hit = match >= 0
+    det, agent = keep[hit], real[match[hit]]
+    mask = batch["agent_fut_mask"][b, agent] > 0.5
+    judged = mask.any(dim=1)
+    det, agent, mask = det[judged], agent[judged], mask[judged]
+    gt = batch["agent_fut_traj"][b, agent].float()
+    pred = out["motion_trajs"][b, det].float()
+    truth, found = batch["gt_boxes"][b, agent].float(), out["det_boxes"][b, det].float()
+    t = torch.arange(1, gt.shape[1] + 1, dtype=gt.dtype) / KEYFRAME_HZ
+
+    def constant_velocity(velocity: torch.Tensor) -> torch.Tensor:
+        return (truth[:, None, 0:2] + velocity[:, None] * t[:, None])[:, None]
+
+    ade, fde = min_displacement_errors(pred, gt, mask)
+    cv_ade, cv_fde = min_displacement_errors(constant_velocity(truth[:, 7:9]), gt, mask)
+    cv_det_ade, _ = min_displacement_errors(constant_velocity(found[:, 7:9]), gt, mask)
+    offset = (truth[:, :2] - found[:, :2])[:, None, None]
+    shifted_ade, _ = min_displacement_errors(pred + offset, gt, mask)
+    return {
+        "min_ade": ade,
+        "min_fde": fde,
+        "cv_oracle_ade": cv_ade,
+        "cv_oracle_fde": cv_fde,
+        "cv_detected_velocity_ade": cv_det_ade,
+        "min_ade_at_true_centre": shifted_ade,
+        "centre_error": (truth[:, :2] - found[:, :2]).norm(dim=-1),
+        "velocity_error": (truth[:, 7:9] - found[:, 7:9]).norm(dim=-1),
+        "true_speed": truth[:, 7:9].norm(dim=-1),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--model", choices=sorted(MODELS), required=True)
+    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument(
+        "--dataroot", help="nuScenes dataroot (default: the embedded synthetic one)"
+    )
+    parser.add_argument("--batches", type=int, default=0, help="val batches to use (0: all)")
+    args = parser.parse_args(argv)
+    model = MODELS[args.model]()
+    load_model_weights(model, args.checkpoint)
+    model.eval()
+    dm = NuScenesDataModule(args.dataroot, batch_size=4, num_workers=0)
+    dm.prepare_data()
+    dm.setup("validate")
+    batches = dm.val_dataloader()
+    if args.batches > 0:
+        batches = (batch for i, batch in zip(range(args.batches), batches, strict=False))
+    rows = breakdown(model, batches)
+    print(f"{args.model} {args.checkpoint}: {len(rows['min_ade'])} matched agents")
+    for name, values in rows.items():
+        print(f"{name:>26}  mean {values.mean():7.3f}  median {values.median():7.3f}")
+
+
+if __name__ == "__main__":
+    main()

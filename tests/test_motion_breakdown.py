@@ -1,0 +1,41 @@
+"""``scripts/motion_error_breakdown.py`` judges exactly the agents MotionMetric judges."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from ma2t_pl.metrics.motion import MotionMetric
+from tests.metrics.test_motion import _scene
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "motion_error_breakdown.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("motion_error_breakdown", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
+    out, batch = _scene()
+    batch["img"] = torch.zeros(1, 6, 3, 4, 4)
+    metric = MotionMetric()
+    metric.update(out, batch)
+    expected = {k: float(v) for k, v in metric.compute().items()}
+    rows = load_script().breakdown(lambda b: SimpleNamespace(outputs=out), [batch])
+    assert len(rows["min_ade"]) == expected["motion_matched"] == 2
+    assert float(rows["min_ade"].mean()) == pytest.approx(expected["motion_min_ade"])
+    assert float(rows["cv_oracle_ade"].mean()) == pytest.approx(expected["motion_cv_min_ade"])
+    # det 0 sits 0.5 m right of car 0, det 1 0.3 m off the pedestrian in y
+    assert rows["centre_error"].tolist() == pytest.approx([0.5, 0.3])
+    # moved by truth - detection = -0.5 m in x: the car's mode 0 (+1 m) is then 0.5 m off
+    # everywhere, its mode 1 0.5 m off at 11 steps and 2.5 m at the last: min ADE 0.5
+    assert float(rows["min_ade_at_true_centre"][0]) == pytest.approx(0.5)
