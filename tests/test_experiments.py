@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from ma2t_pl.cli import main
-from ma2t_pl.experiments import EXPERIMENTS, Workspace, get_experiment, get_preset
+from ma2t_pl.experiments import EXPERIMENTS, PRESETS, Workspace, get_experiment, get_preset
 from ma2t_pl.experiments.catalogue import BASELINES, TableSpec
 from ma2t_pl.experiments.tables import (
     ResultsCache,
@@ -116,6 +116,15 @@ def test_unknown_names_are_refused_with_the_known_ones(capsys: pytest.CaptureFix
     with pytest.raises(SystemExit):
         main(["experiment", "main-table", "--preset", "huge"])
     assert "tiny, small, paper" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_every_experiment_of_every_preset_builds(preset: str):
+    # the smoke test runs only tiny; a preset's settings (attack lists, corruption severities,
+    # budgets) must at least parse for the others, or their runs fail after hours of training
+    for name in EXPERIMENTS:
+        experiment = get_experiment(name, get_preset(preset))
+        assert experiment.jobs and experiment.tables
 
 
 def test_cells_are_mean_and_spread_over_seeds(tmp_path: Path):

@@ -114,7 +114,7 @@ PRESETS: dict[str, Preset] = {
         attack_restarts=1,
         square_queries=20,
         dwaa_interval=20,
-        corruption_severities="1,3,5",
+        corruption_severities="1-5",
     ),
     "paper": Preset(
         name="paper",
