@@ -81,12 +81,21 @@ def preprocess_scene(
 
 
 class NuScenesSamples(Dataset):
-    """The cached samples of some scenes; ``__getitem__`` slices in-memory arrays and mmaps."""
+    """The cached samples of some scenes; ``__getitem__`` slices in-memory arrays and mmaps.
 
-    def __init__(self, folder: Path, scenes: Sequence[dict[str, Any]], grid: BEVGrid) -> None:
+    ``history=1`` adds the previous keyframe of the same scene (``prev_*`` keys of the spec), for
+    temporal models; a scene's first frame repeats itself with ``prev_valid`` False.
+    """
+
+    def __init__(
+        self, folder: Path, scenes: Sequence[dict[str, Any]], grid: BEVGrid, history: int = 0
+    ) -> None:
+        if history not in (0, 1):
+            raise ValueError(f"history must be 0 or 1 (previous keyframes), got {history}")
         self.folder = Path(folder)
         self.scenes = list(scenes)
         self.grid = grid
+        self.history = history
         self.arrays = [cache.load_npz(self.folder / s["targets"]) for s in self.scenes]
         self.index = [(k, f) for k, s in enumerate(self.scenes) for f in range(s["samples"])]
         self._images: dict[int, np.ndarray] = {}
@@ -122,7 +131,21 @@ class NuScenesSamples(Dataset):
         sample["img"] = torch.from_numpy(img)
         sample["scene_index"] = torch.tensor(self.scenes[k]["index"], dtype=torch.int64)
         sample["frame_index"] = torch.tensor(frame, dtype=torch.int64)
+        if self.history:
+            sample.update(self._previous(k, frame))
         return sample
+
+    def _previous(self, k: int, frame: int) -> dict[str, torch.Tensor]:
+        prev = max(frame - 1, 0)
+        arr = self.arrays[k]
+        img = np.asarray(self._scene_images(k)[prev], dtype=np.float32) / 255.0
+        now, before = (np.asarray(arr["lidar2global"][f], dtype=np.float64) for f in (frame, prev))
+        return {
+            "prev_img": torch.from_numpy(img),
+            "prev_lidar2img": torch.from_numpy(np.array(arr["lidar2img"][prev])),
+            "prev2lidar": torch.from_numpy((np.linalg.inv(now) @ before).astype(np.float32)),
+            "prev_valid": torch.tensor(frame > 0),
+        }
 
 
 def collate_samples(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -252,6 +275,7 @@ class NuScenesDataModule(LightningDataModule):
         cache_dir: cache root (default ``$MA2T_CACHE`` or ``~/.cache/ma2t-pl``).
         split: ``"tail"`` (last ``val_scenes`` scenes by name are val) or ``"official"``.
         generate_if_missing: generate the synthetic dataroot at ``dataroot`` if it is absent.
+        history: previous keyframes per sample (0 or 1; temporal models need 1).
     """
 
     def __init__(
@@ -268,8 +292,11 @@ class NuScenesDataModule(LightningDataModule):
         generate_if_missing: bool = True,
         synthetic_scenes: int = 38,
         seed: int = 0,
+        history: int = 0,
     ) -> None:
         super().__init__()
+        if history not in (0, 1):
+            raise ValueError(f"data.history must be 0 or 1 (previous keyframes), got {history}")
         if split not in ("tail", "official"):
             raise ValueError(f"split must be 'tail' or 'official', got {split!r}")
         if len(image_size) != 2 or min(image_size) <= 0:
@@ -287,6 +314,7 @@ class NuScenesDataModule(LightningDataModule):
         self.generate_if_missing = generate_if_missing
         self.synthetic_scenes = synthetic_scenes
         self.seed = seed
+        self.history = history
         self.dataroot = Path(dataroot) if dataroot else self._synthetic_root()
         self.train_set: NuScenesSamples | None = None
         self.val_set: NuScenesSamples | None = None
@@ -402,8 +430,8 @@ class NuScenesDataModule(LightningDataModule):
         manifest = cache.read_manifest(folder)
         assert manifest is not None
         train, val = self._split(manifest["scenes"])
-        self.train_set = NuScenesSamples(folder, train, self.grid)
-        self.val_set = NuScenesSamples(folder, val, self.grid)
+        self.train_set = NuScenesSamples(folder, train, self.grid, self.history)
+        self.val_set = NuScenesSamples(folder, val, self.grid, self.history)
 
     def _loader(self, dataset: NuScenesSamples | None, train: bool) -> DataLoader:
         if dataset is None:

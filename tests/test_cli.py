@@ -69,6 +69,15 @@ def test_vanilla_fit_writes_a_weights_only_checkpoint(vanilla_checkpoints: dict,
     assert ckpt["ma2t_model_class"].endswith("UniADMini" if model == "uniad_mini" else "VADMini")
 
 
+@pytest.mark.parametrize("model", ["uniad_mini", "vad_mini"])
+def test_temporal_config_trains_one_step_on_two_keyframes(
+    small_dataroot: Path, tmp_path: Path, model: str
+):
+    cli = main(fit_args(f"vanilla_{model}_temporal.yaml", small_dataroot, tmp_path))
+    assert cli.trainer.global_step == 1
+    assert cli.model.model.temporal_fusion is not None and cli.datamodule.history == 1
+
+
 @pytest.mark.parametrize("method", ["ma2t", "fat", "p1", "p2", "pinf"])
 @pytest.mark.parametrize("model", ["uniad_mini", "vad_mini"])
 def test_every_finetuning_config_runs_one_step(

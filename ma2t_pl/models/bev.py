@@ -5,11 +5,19 @@ projected into every camera with ``lidar2img``; where it lands in front of the c
 the image, the camera's feature map is bilinearly sampled there. Features are averaged over the
 cameras that see a point, kept per height, then fused by a small conv stack plus a learned BEV
 positional embedding. No learned flatten: a feature moves in BEV exactly as the geometry says.
+
+Temporal models (``temporal=True``) add the previous keyframe's BEV, computed without gradients
+and aligned by ego motion (:class:`TemporalFusion`, as BEVFormer's temporal self-attention is fed):
+a single frame shows where an agent is, two show how fast it moves.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from datamodules.spec import BEVGrid
@@ -133,3 +141,69 @@ class BEVEncoder(nn.Module):
         lifted = lift_features(feats, lidar2img, self.points, image_size)  # [B, C, Z*R*C]
         lifted = lifted.view(b, c, self.num_heights, rows, cols).flatten(1, 2)
         return self.fuse(lifted) + self.pos
+
+
+HISTORY_KEYS: tuple[str, ...] = ("prev_img", "prev_lidar2img", "prev2lidar", "prev_valid")
+
+
+def align_previous_bev(prev: Tensor, prev2lidar: Tensor, grid: BEVGrid) -> Tensor:
+    """The previous frame's BEV ``[B, D, r, c]`` resampled onto this frame's cells.
+
+    Each current cell centre (z = 0) is taken into the previous lidar frame with
+    ``inverse(prev2lidar)`` and the previous BEV is sampled there (bilinear, zeros outside the
+    grid), as BEVFormer aligns its history BEV by ego motion.
+    """
+
+    b, _, rows, cols = prev.shape
+    centres = bev_cell_centres(grid, (rows, cols)).to(prev).flatten(0, 1)  # [R*C, 2]
+    homo = torch.cat(
+        [centres, centres.new_zeros(len(centres), 1), centres.new_ones(len(centres), 1)], -1
+    )
+    lidar2prev = torch.linalg.inv(prev2lidar.to(prev.dtype))
+    there = torch.einsum("bij,pj->bpi", lidar2prev, homo)[..., :2]  # [B, R*C, 2]
+    lo = there.new_tensor([grid.x_min, grid.y_min])
+    span = there.new_tensor([grid.x_max - grid.x_min, grid.y_max - grid.y_min])
+    norm = (2 * (there - lo) / span - 1).view(b, rows, cols, 2)  # grid_sample's (x=col, y=row)
+    return F.grid_sample(prev, norm, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+class TemporalFusion(nn.Module):
+    """This frame's BEV plus the aligned previous one: ``bev + fuse([bev, aligned])``.
+
+    The fusion's last convolution starts at zero, so a temporal model starts as its single-frame
+    self. At a scene's first frame (``prev_valid`` False) the previous BEV counts as zeros.
+    """
+
+    def __init__(self, grid: BEVGrid, dim: int) -> None:
+        super().__init__()
+        self.grid = grid
+        self.fuse = nn.Sequential(
+            nn.Conv2d(2 * dim, dim, 1), nn.ReLU(inplace=True), nn.Conv2d(dim, dim, 3, padding=1)
+        )
+        nn.init.zeros_(self.fuse[-1].weight)
+        nn.init.zeros_(self.fuse[-1].bias)
+
+    def forward(self, bev: Tensor, prev: Tensor, prev2lidar: Tensor, prev_valid: Tensor) -> Tensor:
+        aligned = align_previous_bev(prev, prev2lidar, self.grid)
+        aligned = aligned * prev_valid.to(aligned.dtype).view(-1, 1, 1, 1)
+        return bev + self.fuse(torch.cat([bev, aligned], dim=1))
+
+
+def history_bev(
+    backbone: nn.Module, bev: BEVEncoder, batch: Mapping[str, Any], model: str
+) -> Tensor:
+    """The previous keyframe's BEV, without gradients (BEVFormer's ``obtain_history_bev``).
+
+    The adversary's image noise is on the current frame only; the history stays clean, as in
+    UniAD's temporal queue.
+    """
+
+    missing = [k for k in HISTORY_KEYS if k not in batch]
+    if missing:
+        raise KeyError(
+            f"{model}(temporal=True) needs the previous keyframe in the batch ({', '.join(missing)} "
+            "missing): set data.history: 1 (NuScenesDataModule(history=1))"
+        )
+    img = batch["prev_img"]
+    with torch.no_grad():
+        return bev(backbone(img), batch["prev_lidar2img"], tuple(img.shape[-2:]))

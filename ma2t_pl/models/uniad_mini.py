@@ -24,7 +24,7 @@ from datamodules.spec import (
 )
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
-from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder
+from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, TemporalFusion, history_bev
 from ma2t_pl.models.heatmap import (
     HeatmapQueries,
     PeakBoxHead,
@@ -89,6 +89,10 @@ class UniADMini(EndToEndModel):
       cumulative waypoint offsets on the constant speed / yaw-rate rollout of ``ego_status``;
       masked L2 plus UniAD's three-margin collision term.
 
+    ``temporal=True`` fuses the previous keyframe's BEV (no gradients, aligned by ego motion;
+    needs ``data.history: 1``) into this frame's before every head, as UniAD's and VAD's temporal
+    BEV does: one frame shows where agents are, two how fast they move.
+
     Every interface tensor is standardised (LayerNorm without affine: zero mean, unit variance per
     token) right before its injection point, so a feature noise budget such as linf 0.1 is the
     same relative perturbation at every point. ``motion_plan`` carries all motion queries
@@ -114,12 +118,14 @@ class UniADMini(EndToEndModel):
         modes: int = 6,
         heights: tuple[float, ...] = DEFAULT_HEIGHTS,
         plan_layers: int = 2,
+        temporal: bool = False,
     ) -> None:
         super().__init__()
         self.grid = grid
         self.num_queries = num_queries
         self.backbone = ImageBackbone(dim)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
+        self.temporal_fusion = TemporalFusion(grid, dim) if temporal else None
         # track
         classes = len(DETECTION_CLASSES)
         self.track = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), layers=2)
@@ -147,6 +153,9 @@ class UniADMini(EndToEndModel):
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
         bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
+        if self.temporal_fusion is not None:
+            prev = history_bev(self.backbone, self.bev, batch, type(self).__name__)
+            bev = self.temporal_fusion(bev, prev, batch["prev2lidar"], batch["prev_valid"])
         tokens = bev_tokens(bev)
         b, q = img.shape[0], self.num_queries
         out: dict[str, Any] = {}

@@ -1,0 +1,41 @@
+# Vanilla (clean) training of the temporal variant (previous keyframe's BEV, data.history: 1)
+# of VAD-mini from scratch on the embedded synthetic nuScenes data.
+#   ma2t fit --config configs/vanilla_vad_mini_temporal.yaml
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  max_epochs: 10
+  precision: 32-true
+  log_every_n_steps: 25
+  gradient_clip_val: 5.0
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: vanilla_vad_mini_temporal
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/plan_l2_at_avg
+        mode: min
+        save_last: true
+        filename: best-{epoch:02d}
+        dirpath: runs/vanilla_vad_mini_temporal/checkpoints
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+model:
+  model:
+    class_path: ma2t_pl.models.VADMini
+    init_args:
+      temporal: true        # the previous keyframe's BEV, aligned by ego motion
+  lr: 0.002
+  weight_decay: 0.01
+  warmup_steps: 100
+data:
+  dataroot: null          # null: generate the synthetic dataroot into the cache on first use
+  version: v1.0-trainval
+  batch_size: 4
+  num_workers: 2
+  history: 1              # each sample carries the previous keyframe
