@@ -15,6 +15,7 @@ A forecast that is worse than the oracle only through ``centre_error`` needs a b
 one whose ``velocity_error`` is of the order of the true speed cannot see motion (one frame).
 
     python scripts/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
+        [--temporal]   # a model trained with temporal: true (and data.history: 1)
 """
 
 from __future__ import annotations
@@ -94,11 +95,14 @@ def main(argv: list[str] | None = None) -> None:
         "--dataroot", help="nuScenes dataroot (default: the embedded synthetic one)"
     )
     parser.add_argument("--batches", type=int, default=0, help="val batches to use (0: all)")
+    parser.add_argument("--temporal", action="store_true", help="the temporal model variant")
     args = parser.parse_args(argv)
-    model = MODELS[args.model]()
+    model = MODELS[args.model](temporal=args.temporal)
     load_model_weights(model, args.checkpoint)
     model.eval()
-    dm = NuScenesDataModule(args.dataroot, batch_size=4, num_workers=0)
+    dm = NuScenesDataModule(
+        args.dataroot, batch_size=4, num_workers=0, history=1 if args.temporal else 0
+    )
     dm.prepare_data()
     dm.setup("validate")
     batches = dm.val_dataloader()
