@@ -146,6 +146,18 @@ def test_cells_are_mean_and_spread_over_seeds(tmp_path: Path):
     assert "| pgd_linf | 2.33 ± 1.53 |" in render(spec, {"pgd_linf": {"MA2T": cell}})
 
 
+def test_corruption_summary_averages_the_severities(tiny_out: Path):
+    summary, full = tables_of(tiny_out, "corruptions")
+    assert summary["title"].startswith("Natural corruptions, mean over severities")
+    for row, cells in summary["values"].items():
+        members = [v for k, v in full["values"][row].items() if k.startswith("frost:")]
+        assert cells["frost (mean)"]["mean"] == pytest.approx(
+            statistics.fmean(c["mean"] for c in members)
+        )
+    markdown = (tiny_out / "corruptions" / "tables.md").read_text()
+    assert "| | clean | contrast (mean) | frost (mean) |" in markdown
+
+
 def test_report_only_tabulates_what_is_done_and_runs_nothing(tmp_path: Path):
     out = tmp_path / "empty"
     main(["experiment", "main-table", "--preset", "tiny", "--out", str(out), "--report-only"])

@@ -90,7 +90,8 @@ class TableSpec:
     ``cells[(row, column)] = (eval job, checkpoint label, attack label)``; cells of several seeds
     are listed under the same key and reported as mean and spread. ``reference_row`` (compare
     each cell with that row's cell in its column) or ``reference_column`` (with that column's
-    cell in its row) adds a table of paired per-sample differences to the reference.
+    cell in its row) adds a table of paired per-sample differences to the reference. ``display``
+    picks the columns (and averages) to print; every value is in ``tables.json`` regardless.
     """
 
     title: str
@@ -103,6 +104,7 @@ class TableSpec:
     averages: dict[str, list[str]] = field(default_factory=dict)
     reference_row: str = ""
     reference_column: str = ""
+    display: list[str] | None = None
 
 
 # ------------------------------------------------------------------------------ job builders
@@ -448,21 +450,30 @@ def _robustness(name: str, preset: Preset, title: str, **attacks) -> Experiment:
         for row in rows:
             for col in columns:
                 cells.setdefault((row, col), []).append((ev.name, row, col))
-    table = TableSpec(
-        f"{title} ({model}), planning L2 avg (m)", rows, columns, cells, reference_row="MA2T"
-    )
+    table = TableSpec(f"{title} ({model}), planning L2 avg (m)", rows, columns, cells)
     return Experiment(name, jobs, [table])
 
 
 def corruptions(preset: Preset) -> Experiment:
     spec = ",".join(f"{c}:{preset.corruption_severities}" for c in CORRUPTIONS)
-    return _robustness("corruptions", preset, "Natural corruptions", corruptions=spec)
+    exp = _robustness("corruptions", preset, "Natural corruptions", corruptions=spec)
+    full = exp.tables[0]
+    averages = {
+        f"{c} (mean)": [col for col in full.columns if col.startswith(f"{c}:")] for c in CORRUPTIONS
+    }
+    summary = TableSpec(
+        full.title.replace("Natural corruptions", "Natural corruptions, mean over severities"),
+        full.rows, full.columns, full.cells, averages=averages, display=["clean", *averages],
+    )  # fmt: skip
+    return Experiment(exp.name, exp.jobs, [summary, full])
 
 
 def adaptive(preset: Preset) -> Experiment:
-    return _robustness(
+    exp = _robustness(
         "adaptive", preset, "Adaptive attacks (budget 0.2 per point)", adaptive=ADAPTIVE
     )
+    exp.tables[0].reference_row = "MA2T"
+    return exp
 
 
 EXPERIMENTS: dict[str, Callable[[Preset], Experiment]] = {

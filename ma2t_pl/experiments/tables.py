@@ -182,7 +182,10 @@ def fmt_cell(cell: Mapping[str, Any], percent: bool = False) -> str:
 
 
 def columns_of(spec: TableSpec) -> list[str]:
-    """Table columns with each average placed before the last column (the paper's AVG)."""
+    """Printed columns: ``display``, or the columns with each average placed before the last
+    column (the paper's AVG)."""
+    if spec.display is not None:
+        return list(spec.display)
     if not spec.averages:
         return list(spec.columns)
     return [*spec.columns[:-1], *spec.averages, spec.columns[-1]]
