@@ -77,9 +77,17 @@ def test_main_table_has_the_papers_layout(tiny_out: Path):
 
 
 def test_attacks_do_damage_in_the_tables(tiny_out: Path):
-    """Sanity of the pipeline, not of the defence: PGD hurts the vanilla model's plan."""
+    """Sanity of the pipeline, not of the defence: PGD raises the loss it maximises.
+
+    Its objective is the total loss; one step on a tiny two-sample model need not raise the
+    planning L2 too (it moved it by -0.01 m on one machine and up on another)."""
+    results = json.loads(
+        (tiny_out / "eval" / "quickstart_uniad_mini_s0" / "results.json").read_text()
+    )
+    attacked = results["models"]["Vanilla"]["attacks"]["pgd_linf"]
+    assert attacked["damage"] > attacked["clean_damage"]
     values = tables_of(tiny_out, "quickstart")[0]["values"]
-    assert values["Vanilla"]["pgd_linf"]["mean"] > values["Vanilla"]["clean"]["mean"]
+    assert values["Vanilla"]["pgd_linf"]["mean"] != values["Vanilla"]["clean"]["mean"]
 
 
 def test_a_rerun_skips_every_finished_job(tiny_out: Path, capsys: pytest.CaptureFixture):
