@@ -28,8 +28,7 @@ import torch
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.spec import KEYFRAME_HZ
 from ma2t_pl.checkpoints import load_model_weights
-from ma2t_pl.metrics.matching import greedy_center_match
-from ma2t_pl.metrics.motion import min_displacement_errors
+from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors
 from ma2t_pl.models import UniADMini, VADMini
 
 MODELS = {"uniad_mini": UniADMini, "vad_mini": VADMini}
@@ -50,14 +49,10 @@ def breakdown(
 
 
 def _matched_errors(out, batch, b: int, score_threshold: float) -> dict[str, torch.Tensor]:
-    keep = (out["det_scores"][b] >= score_threshold).nonzero().squeeze(1)
-    real = batch["agent_mask"][b].bool().nonzero().squeeze(1)
-    match = greedy_center_match(
-        out["det_boxes"][b, keep, :2], out["det_scores"][b, keep], out["det_labels"][b, keep],
-        batch["gt_boxes"][b, real, :2], batch["gt_labels"][b, real], 2.0,
+    det, agent = matched_agents(
+        out["det_boxes"][b], out["det_scores"][b], out["det_labels"][b], batch["gt_boxes"][b],
+        batch["gt_labels"][b], batch["agent_mask"][b], score_threshold,
     )  # fmt: skip
-    hit = match >= 0
-    det, agent = keep[hit], real[match[hit]]
     mask = batch["agent_fut_mask"][b, agent] > 0.5
     judged = mask.any(dim=1)
     det, agent, mask = det[judged], agent[judged], mask[judged]

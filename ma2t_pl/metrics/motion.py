@@ -49,6 +49,27 @@ def min_displacement_errors(pred: Tensor, gt: Tensor, mask: Tensor) -> tuple[Ten
     return ade.amin(dim=1), fde.amin(dim=1)
 
 
+def matched_agents(
+    boxes: Tensor,
+    scores: Tensor,
+    labels: Tensor,
+    gt_boxes: Tensor,
+    gt_labels: Tensor,
+    agent_mask: Tensor,
+    score_threshold: float = 0.3,
+    match_distance: float = 2.0,
+) -> tuple[Tensor, Tensor]:
+    """One sample's (detection indices, agent indices) that the forecasts are judged on."""
+    keep = (scores >= score_threshold).nonzero().squeeze(1)
+    real = agent_mask.bool().nonzero().squeeze(1)
+    match = greedy_center_match(
+        boxes[keep, :2], scores[keep], labels[keep], gt_boxes[real, :2], gt_labels[real],
+        match_distance,
+    )  # fmt: skip
+    hit = match >= 0
+    return keep[hit], real[match[hit]]
+
+
 class MotionMetric(Metric):
     """minADE / minFDE / miss rate over matched detections.
 
@@ -109,19 +130,12 @@ class MotionMetric(Metric):
             )
         preds, gts = [], []
         for b in range(boxes.shape[0]):
-            keep = (scores[b] >= self.score_threshold).nonzero().squeeze(1)
-            real = agent_mask[b].nonzero().squeeze(1)
-            match = greedy_center_match(
-                boxes[b, keep, :2],
-                scores[b, keep],
-                labels[b, keep],
-                gt_boxes[b, real, :2],
-                gt_labels[b, real],
-                self.match_distance,
-            )
-            hit = match >= 0
-            preds.append(trajs[b, keep[hit]])
-            gts.append(real[match[hit]] + b * agent_mask.shape[1])
+            det, agent = matched_agents(
+                boxes[b], scores[b], labels[b], gt_boxes[b], gt_labels[b], agent_mask[b],
+                self.score_threshold, self.match_distance,
+            )  # fmt: skip
+            preds.append(trajs[b, det])
+            gts.append(agent + b * agent_mask.shape[1])
         gt_index = torch.cat(gts)
         pred = torch.cat(preds).float()
         gt = gt_traj.flatten(0, 1)[gt_index].float()

@@ -9,6 +9,8 @@ attention and carry on into Motion/Occ/Plan like learned ones would.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -17,6 +19,8 @@ from torch import Tensor, nn
 from datamodules.spec import BEVGrid
 from ma2t_pl.models.bev import bev_cell_centres
 from ma2t_pl.models.layers import CrossAttention, SelfAttention, grid_to_unit, mlp
+from ma2t_pl.models.losses import VELOCITY_BOX_CODE_WEIGHTS, detection_set_loss
+from ma2t_pl.models.matching import Match
 
 # Initial heatmap probability (CenterPoint's bias init -2.19): the loss starts balanced.
 HEATMAP_PRIOR = 0.1
@@ -146,3 +150,20 @@ class PeakBoxHead(nn.Module):
 
         raw = self.reg(queries)
         return self.cls(queries), torch.cat([peak_xy + raw[..., :2], raw[..., 2:]], dim=-1)
+
+
+def peak_detection_loss(
+    heat: Tensor,
+    logits: Tensor,
+    code: Tensor,
+    batch: Mapping[str, Any],
+    matches: list[Match],
+    grid: BEVGrid,
+) -> Tensor:
+    """The detection loss of heatmap-seeded queries: matched set loss + the heatmap's focal loss."""
+    boxes, labels = batch["gt_boxes"], batch["gt_labels"]
+    sets = detection_set_loss(logits, code, boxes, labels, matches, VELOCITY_BOX_CODE_WEIGHTS)
+    target = centre_heatmap_targets(
+        boxes, labels, batch["agent_mask"], grid, tuple(heat.shape[-2:]), heat.shape[1]
+    )
+    return sets + focal_heatmap_loss(heat, target)

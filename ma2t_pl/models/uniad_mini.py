@@ -28,8 +28,7 @@ from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, TemporalFusion, hist
 from ma2t_pl.models.heatmap import (
     HeatmapQueries,
     PeakBoxHead,
-    centre_heatmap_targets,
-    focal_heatmap_loss,
+    peak_detection_loss,
 )
 from ma2t_pl.models.layers import (
     CrossAttention,
@@ -44,8 +43,6 @@ from ma2t_pl.models.layers import (
     standardise,
 )
 from ma2t_pl.models.losses import (
-    VELOCITY_BOX_CODE_WEIGHTS,
-    detection_set_loss,
     dice_bce_loss,
     has_targets,
     masked_l2_loss,
@@ -228,23 +225,7 @@ class UniADMini(EndToEndModel):
         matches = match_detections(
             logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
         )
-        track = detection_set_loss(
-            logits,
-            code,
-            batch["gt_boxes"],
-            batch["gt_labels"],
-            matches,
-            VELOCITY_BOX_CODE_WEIGHTS,
-        )
-        heat_gt = centre_heatmap_targets(
-            batch["gt_boxes"],
-            batch["gt_labels"],
-            batch["agent_mask"],
-            self.grid,
-            tuple(heat.shape[-2:]),
-            heat.shape[1],
-        )
-        track = track + focal_heatmap_loss(heat, heat_gt)
+        track = peak_detection_loss(heat, logits, code, batch, matches, self.grid)
 
         # motion rows: matched agents, then the ego query against the ego's (shorter) future
         q = self.num_queries

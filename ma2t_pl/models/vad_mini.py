@@ -32,8 +32,7 @@ from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, TemporalFusion, hist
 from ma2t_pl.models.heatmap import (
     HeatmapQueries,
     PeakBoxHead,
-    centre_heatmap_targets,
-    focal_heatmap_loss,
+    peak_detection_loss,
 )
 from ma2t_pl.models.layers import (
     CrossAttention,
@@ -49,8 +48,6 @@ from ma2t_pl.models.layers import (
     unit_to_grid,
 )
 from ma2t_pl.models.losses import (
-    VELOCITY_BOX_CODE_WEIGHTS,
-    detection_set_loss,
     dice_bce_loss,
     gather_matched,
     has_targets,
@@ -213,14 +210,7 @@ class VADMini(EndToEndModel):
         matches = match_detections(
             logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
         )
-        det = detection_set_loss(
-            logits, code, batch["gt_boxes"], batch["gt_labels"], matches, VELOCITY_BOX_CODE_WEIGHTS
-        )
-        heat_gt = centre_heatmap_targets(
-            batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"], self.grid,
-            tuple(heat.shape[-2:]), heat.shape[1],
-        )  # fmt: skip
-        det = det + focal_heatmap_loss(heat, heat_gt)
+        det = peak_detection_loss(heat, logits, code, batch, matches, self.grid)
 
         gt_unit = grid_to_unit(batch["map_vectors"], self.grid)
         map_matches = match_polylines(map_logits, map_unit, gt_unit, batch["map_vector_labels"])
