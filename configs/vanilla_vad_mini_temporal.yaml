@@ -1,4 +1,4 @@
-# Vanilla (clean) training of the temporal variant (previous keyframe's BEV, data.history: 1)
+# Vanilla (clean) training of the temporal variant (the two previous keyframes' BEV, data.history: 2)
 # of VAD-mini from scratch on the embedded synthetic nuScenes data.
 #   ma2t fit --config configs/vanilla_vad_mini_temporal.yaml
 seed_everything: 0
@@ -29,7 +29,7 @@ model:
   model:
     class_path: ma2t_pl.models.VADMini
     init_args:
-      temporal: true        # the previous keyframe's BEV, aligned by ego motion
+      history: 2            # the two previous keyframes' BEV (1 s), aligned by ego motion
   lr: 0.002
   weight_decay: 0.01
   warmup_steps: 100
@@ -38,4 +38,4 @@ data:
   version: v1.0-trainval
   batch_size: 4
   num_workers: 2
-  history: 1              # each sample carries the previous keyframe
+  history: 2              # each sample carries the two previous keyframes

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from datamodules import cache, map_raster, nuscenes_reader, targets
 from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, load_image
-from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, BEVGrid
+from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, MAX_HISTORY, BEVGrid
 
 _PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
 _STRINGS = ("sample_token", "scene_token")
@@ -83,15 +83,18 @@ def preprocess_scene(
 class NuScenesSamples(Dataset):
     """The cached samples of some scenes; ``__getitem__`` slices in-memory arrays and mmaps.
 
-    ``history=1`` adds the previous keyframe of the same scene (``prev_*`` keys of the spec), for
-    temporal models; a scene's first frame repeats itself with ``prev_valid`` False.
+    ``history=T`` adds the previous ``T`` keyframes of the same scene, nearest first (``prev_*``
+    keys of the spec), for temporal models; before a scene's first frame that frame repeats
+    itself with ``prev_valid`` False.
     """
 
     def __init__(
         self, folder: Path, scenes: Sequence[dict[str, Any]], grid: BEVGrid, history: int = 0
     ) -> None:
-        if history not in (0, 1):
-            raise ValueError(f"history must be 0 or 1 (previous keyframes), got {history}")
+        if not 0 <= history <= MAX_HISTORY:
+            raise ValueError(
+                f"history must be 0 to {MAX_HISTORY} previous keyframes, got {history}"
+            )
         self.folder = Path(folder)
         self.scenes = list(scenes)
         self.grid = grid
@@ -136,15 +139,18 @@ class NuScenesSamples(Dataset):
         return sample
 
     def _previous(self, k: int, frame: int) -> dict[str, torch.Tensor]:
-        prev = max(frame - 1, 0)
+        steps = range(1, self.history + 1)
+        prev = [max(frame - s, 0) for s in steps]
         arr = self.arrays[k]
-        img = np.asarray(self._scene_images(k)[prev], dtype=np.float32) / 255.0
-        now, before = (np.asarray(arr["lidar2global"][f], dtype=np.float64) for f in (frame, prev))
+        images = self._scene_images(k)
+        img = np.stack([np.asarray(images[f], dtype=np.float32) / 255.0 for f in prev])
+        now = np.linalg.inv(np.asarray(arr["lidar2global"][frame], dtype=np.float64))
+        before = np.stack([np.asarray(arr["lidar2global"][f], dtype=np.float64) for f in prev])
         return {
             "prev_img": torch.from_numpy(img),
-            "prev_lidar2img": torch.from_numpy(np.array(arr["lidar2img"][prev])),
-            "prev2lidar": torch.from_numpy((np.linalg.inv(now) @ before).astype(np.float32)),
-            "prev_valid": torch.tensor(frame > 0),
+            "prev_lidar2img": torch.from_numpy(np.stack([arr["lidar2img"][f] for f in prev])),
+            "prev2lidar": torch.from_numpy((now @ before).astype(np.float32)),
+            "prev_valid": torch.tensor([frame - s >= 0 for s in steps]),
         }
 
 
@@ -275,7 +281,8 @@ class NuScenesDataModule(LightningDataModule):
         cache_dir: cache root (default ``$MA2T_CACHE`` or ``~/.cache/ma2t-pl``).
         split: ``"tail"`` (last ``val_scenes`` scenes by name are val) or ``"official"``.
         generate_if_missing: generate the synthetic dataroot at ``dataroot`` if it is absent.
-        history: previous keyframes per sample (0 or 1; temporal models need 1).
+        history: previous keyframes per sample (0 to MAX_HISTORY; a model with ``history: T``
+            needs ``T``).
     """
 
     def __init__(
@@ -295,8 +302,10 @@ class NuScenesDataModule(LightningDataModule):
         history: int = 0,
     ) -> None:
         super().__init__()
-        if history not in (0, 1):
-            raise ValueError(f"data.history must be 0 or 1 (previous keyframes), got {history}")
+        if not 0 <= history <= MAX_HISTORY:
+            raise ValueError(
+                f"data.history must be 0 to {MAX_HISTORY} previous keyframes, got {history}"
+            )
         if split not in ("tail", "official"):
             raise ValueError(f"split must be 'tail' or 'official', got {split!r}")
         if len(image_size) != 2 or min(image_size) <= 0:

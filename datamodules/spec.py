@@ -41,11 +41,12 @@ map vectors, ``Hb x Wb`` the BEV grid)::
     occ_future        float32 [B, 5, Hb, Wb]    OCC_CLASSES occupancy, current + 4 future frames
     occ_mask          float32 [B, 5]            1 where that frame exists (0 past the scene end)
     lidar2global      float32 [B, 4, 4]         the sample's lidar frame -> global frame
-    prev_img          float32 [B, N, 3, H, W]   with ``history=1``: the previous keyframe's images
-                                                (the sample's own at a scene's first frame)
-    prev_lidar2img    float32 [B, N, 4, 4]      their lidar2img (previous lidar frame -> pixels)
-    prev2lidar        float32 [B, 4, 4]         previous lidar frame -> this sample's lidar frame
-    prev_valid        bool    [B]               False at a scene's first frame
+    prev_img          float32 [B, T, N, 3, H, W] with ``history=T``: the previous T keyframes'
+                                                images, nearest first (before a scene's first
+                                                frame: that frame's own)
+    prev_lidar2img    float32 [B, T, N, 4, 4]   their lidar2img (previous lidar frame -> pixels)
+    prev2lidar        float32 [B, T, 4, 4]      previous lidar frames -> this sample's lidar frame
+    prev_valid        bool    [B, T]            False for frames before the scene's first
     scene_index       int64   [B]               index of the scene in the dataset
     frame_index       int64   [B]               index of the sample within its scene
     timestamp         int64   [B]               microseconds, as nuScenes
@@ -164,4 +165,5 @@ class BEVGrid:
 DEFAULT_BEV_GRID = BEVGrid()
 DEFAULT_IMAGE_SIZE = (128, 72)  # (width, height): nuScenes 1600 x 900 scaled by 0.08
 MAX_AGENTS = 64
+MAX_HISTORY = 4  # previous keyframes a sample may carry (2 s at 2 Hz)
 MAX_MAP_VECTORS = 32

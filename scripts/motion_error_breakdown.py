@@ -15,7 +15,7 @@ A forecast that is worse than the oracle only through ``centre_error`` needs a b
 one whose ``velocity_error`` is of the order of the true speed cannot see motion (one frame).
 
     python scripts/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
-        [--temporal]   # a model trained with temporal: true (and data.history: 1)
+        [--history 2]   # a model trained with history: 2 (and data.history: 2)
 """
 
 from __future__ import annotations
@@ -90,14 +90,14 @@ def main(argv: list[str] | None = None) -> None:
         "--dataroot", help="nuScenes dataroot (default: the embedded synthetic one)"
     )
     parser.add_argument("--batches", type=int, default=0, help="val batches to use (0: all)")
-    parser.add_argument("--temporal", action="store_true", help="the temporal model variant")
+    parser.add_argument(
+        "--history", type=int, default=0, help="previous keyframes of a temporal model (0: none)"
+    )
     args = parser.parse_args(argv)
-    model = MODELS[args.model](temporal=args.temporal)
+    model = MODELS[args.model](history=args.history)
     load_model_weights(model, args.checkpoint)
     model.eval()
-    dm = NuScenesDataModule(
-        args.dataroot, batch_size=4, num_workers=0, history=1 if args.temporal else 0
-    )
+    dm = NuScenesDataModule(args.dataroot, batch_size=4, num_workers=0, history=args.history)
     dm.prepare_data()
     dm.setup("validate")
     batches = dm.val_dataloader()

@@ -70,12 +70,12 @@ def test_vanilla_fit_writes_a_weights_only_checkpoint(vanilla_checkpoints: dict,
 
 
 @pytest.mark.parametrize("model", ["uniad_mini", "vad_mini"])
-def test_temporal_config_trains_one_step_on_two_keyframes(
+def test_temporal_config_trains_one_step_on_three_keyframes(
     small_dataroot: Path, workdir: Path, tmp_path: Path, model: str
 ):
     cli = main(fit_args(f"vanilla_{model}_temporal.yaml", small_dataroot, tmp_path))
     assert cli.trainer.global_step == 1
-    assert cli.model.model.temporal_fusion is not None and cli.datamodule.history == 1
+    assert cli.model.model.temporal_fusion is not None and cli.datamodule.history == 2
 
 
 @pytest.mark.parametrize("method", ["ma2t", "fat", "p1", "p2", "pinf"])

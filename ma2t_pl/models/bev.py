@@ -6,9 +6,10 @@ the image, the camera's feature map is bilinearly sampled there. Features are av
 cameras that see a point, kept per height, then fused by a small conv stack plus a learned BEV
 positional embedding. No learned flatten: a feature moves in BEV exactly as the geometry says.
 
-Temporal models (``temporal=True``) add the previous keyframe's BEV, computed without gradients
-and aligned by ego motion (:class:`TemporalFusion`, as BEVFormer's temporal self-attention is fed):
-a single frame shows where an agent is, two show how fast it moves.
+Temporal models (``history=T``) add the previous ``T`` keyframes' BEV, computed without
+gradients (:class:`HistoryBEV`) and aligned by ego motion (:class:`TemporalFusion`, as
+BEVFormer's temporal self-attention is fed): a single frame shows where an agent is, several
+show how fast it moves.
 """
 
 from __future__ import annotations
@@ -147,7 +148,7 @@ HISTORY_KEYS: tuple[str, ...] = ("prev_img", "prev_lidar2img", "prev2lidar", "pr
 
 
 def align_previous_bev(prev: Tensor, prev2lidar: Tensor, grid: BEVGrid) -> Tensor:
-    """The previous frame's BEV ``[B, D, r, c]`` resampled onto this frame's cells.
+    """A previous frame's BEV ``[B, D, r, c]`` resampled onto this frame's cells.
 
     Each current cell centre (z = 0) is taken into the previous lidar frame with
     ``inverse(prev2lidar)`` and the previous BEV is sampled there (bilinear, zeros outside the
@@ -168,42 +169,86 @@ def align_previous_bev(prev: Tensor, prev2lidar: Tensor, grid: BEVGrid) -> Tenso
 
 
 class TemporalFusion(nn.Module):
-    """This frame's BEV plus the aligned previous one: ``bev + fuse([bev, aligned])``.
+    """This frame's BEV plus ``frames`` aligned previous ones: ``bev + fuse([bev, aligned...])``.
 
-    The fusion's last convolution starts at zero, so a temporal model starts as its single-frame
-    self. At a scene's first frame (``prev_valid`` False) the previous BEV counts as zeros.
+    The fusion ends in a dilated 3x3 convolution, so it compares cells up to 3 cells (6 m on the
+    default 2 m raster) apart: a 10 m/s agent moves 2.5 cells between keyframes. Its last
+    convolution starts at zero, so a temporal model starts as its single-frame self. History
+    frames before a scene's first frame (``prev_valid`` False) count as zeros.
     """
 
-    def __init__(self, grid: BEVGrid, dim: int) -> None:
+    def __init__(self, grid: BEVGrid, dim: int, frames: int = 1) -> None:
         super().__init__()
+        if frames < 1:
+            raise ValueError(f"TemporalFusion needs at least one previous frame, got {frames}")
         self.grid = grid
+        self.frames = frames
         self.fuse = nn.Sequential(
-            nn.Conv2d(2 * dim, dim, 1), nn.ReLU(inplace=True), nn.Conv2d(dim, dim, 3, padding=1)
+            nn.Conv2d((frames + 1) * dim, dim, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(dim, dim, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(dim, dim, 3, padding=2, dilation=2),
         )
         nn.init.zeros_(self.fuse[-1].weight)
         nn.init.zeros_(self.fuse[-1].bias)
 
     def forward(self, bev: Tensor, prev: Tensor, prev2lidar: Tensor, prev_valid: Tensor) -> Tensor:
-        aligned = align_previous_bev(prev, prev2lidar, self.grid)
-        aligned = aligned * prev_valid.to(aligned.dtype).view(-1, 1, 1, 1)
-        return bev + self.fuse(torch.cat([bev, aligned], dim=1))
+        """``prev [B, T, D, r, c]``, ``prev2lidar [B, T, 4, 4]``, ``prev_valid [B, T]``."""
+        b, t = prev.shape[:2]
+        if t != self.frames:
+            raise ValueError(f"TemporalFusion expects {self.frames} previous frames, got {t}")
+        aligned = align_previous_bev(prev.flatten(0, 1), prev2lidar.flatten(0, 1), self.grid)
+        aligned = aligned * prev_valid.to(aligned.dtype).reshape(-1, 1, 1, 1)
+        return bev + self.fuse(torch.cat([bev, aligned.view(b, -1, *bev.shape[2:])], dim=1))
 
 
-def history_bev(
-    backbone: nn.Module, bev: BEVEncoder, batch: Mapping[str, Any], model: str
-) -> Tensor:
-    """The previous keyframe's BEV, without gradients (BEVFormer's ``obtain_history_bev``).
+class HistoryBEV(nn.Module):
+    """The previous keyframes' BEV, without gradients (BEVFormer's ``obtain_history_bev``).
 
     The adversary's image noise is on the current frame only; the history stays clean, as in
-    UniAD's temporal queue.
+    UniAD's temporal queue. Because the history does not depend on the noise, the result is
+    kept for the batch it was computed from and reused while that batch's ``prev_img`` and the
+    backbone and BEV weights are unchanged (checked by tensor identity and autograd version
+    counters): the K forwards of a PGD inner loop and the forward on its final noise compute it
+    once, not K + 1 times.
     """
 
-    missing = [k for k in HISTORY_KEYS if k not in batch]
-    if missing:
-        raise KeyError(
-            f"{model}(temporal=True) needs the previous keyframe in the batch ({', '.join(missing)} "
-            "missing): set data.history: 1 (NuScenesDataModule(history=1))"
-        )
-    img = batch["prev_img"]
-    with torch.no_grad():
-        return bev(backbone(img), batch["prev_lidar2img"], tuple(img.shape[-2:]))
+    def __init__(self, frames: int, model: str) -> None:
+        super().__init__()
+        self.frames = frames
+        self.model = model
+        self._img: Tensor | None = None  # held, so its id cannot be reused by a new batch
+        self._key: tuple[Any, ...] | None = None
+        self._value: Tensor | None = None
+
+    def forward(self, backbone: nn.Module, bev: BEVEncoder, batch: Mapping[str, Any]) -> Tensor:
+        missing = [k for k in HISTORY_KEYS if k not in batch]
+        if missing:
+            raise KeyError(
+                f"{self.model}(history={self.frames}) needs {self.frames} previous keyframe(s) "
+                f"in the batch ({', '.join(missing)} missing): set data.history: {self.frames} "
+                f"(NuScenesDataModule(history={self.frames}))"
+            )
+        img = batch["prev_img"]
+        if img.dim() != 6 or img.shape[1] != self.frames:
+            raise ValueError(
+                f"{self.model}(history={self.frames}) needs batch['prev_img'] of shape "
+                f"[B, {self.frames}, N, 3, H, W], got {tuple(img.shape)}: set data.history: "
+                f"{self.frames}"
+            )
+        weights = [p for m in (backbone, bev) for p in m.parameters()]
+        key = (
+            img._version, backbone.training, bev.training,
+            tuple(p._version for p in weights), tuple(p.data_ptr() for p in weights),
+            torch.is_autocast_enabled(img.device.type),
+        )  # fmt: skip
+        if self._img is img and self._key == key and self._value is not None:
+            return self._value
+        with torch.no_grad():
+            flat = img.flatten(0, 1)
+            lidar2img = batch["prev_lidar2img"].flatten(0, 1)
+            out = bev(backbone(flat), lidar2img, tuple(img.shape[-2:]))
+        value = out.view(img.shape[0], self.frames, *out.shape[1:])
+        self._img, self._key, self._value = img, key, value
+        return value

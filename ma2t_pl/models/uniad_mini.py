@@ -10,6 +10,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from datamodules.spec import (
@@ -24,7 +25,7 @@ from datamodules.spec import (
 )
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
-from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, TemporalFusion, history_bev
+from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, HistoryBEV, TemporalFusion
 from ma2t_pl.models.heatmap import (
     HeatmapQueries,
     PeakBoxHead,
@@ -79,16 +80,18 @@ class UniADMini(EndToEndModel):
       steps (cumulative offsets on the constant-velocity extrapolation of the detected centre
       and velocity; the ego at its current speed) with mode scores; winner-takes-all on
       GT-matched queries and on the ego query against the ego's future.
-    * Occ: BEV cells of each future frame attend to the agents' motion queries (max over modes);
-      dice + BCE against ``occ_future``.
+    * Occ: BEV cells of each future frame, average-pooled by ``occ_stride`` (default 2: 4 m
+      cells), attend to the agents' motion queries (max over modes), then a dense head
+      upsamples to the target grid, as UniAD's OccHead attends on a 4x downsampled BEV; dice +
+      BCE against ``occ_future``.
     * Plan: the ego motion queries with the command embedding (max over modes) plus an ego-status
       embedding attend to the agents' motion queries and BEV (``plan_layers`` rounds); 6
       cumulative waypoint offsets on the constant speed / yaw-rate rollout of ``ego_status``;
       masked L2 plus UniAD's three-margin collision term.
 
-    ``temporal=True`` fuses the previous keyframe's BEV (no gradients, aligned by ego motion;
-    needs ``data.history: 1``) into this frame's before every head, as UniAD's and VAD's temporal
-    BEV does: one frame shows where agents are, two how fast they move.
+    ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;
+    needs ``data.history: T``) into this frame's before every head, as UniAD's and VAD's temporal
+    BEV does: one frame shows where agents are, several how fast they move.
 
     Every interface tensor is standardised (LayerNorm without affine: zero mean, unit variance per
     token) right before its injection point, so a feature noise budget such as linf 0.1 is the
@@ -115,14 +118,27 @@ class UniADMini(EndToEndModel):
         modes: int = 6,
         heights: tuple[float, ...] = DEFAULT_HEIGHTS,
         plan_layers: int = 2,
-        temporal: bool = False,
+        history: int = 0,
+        occ_stride: int = 2,
     ) -> None:
         super().__init__()
+        if occ_stride < 1 or bev_size[0] % occ_stride or bev_size[1] % occ_stride:
+            raise ValueError(
+                f"UniADMini: occ_stride must be >= 1 and divide bev_size {tuple(bev_size)}, "
+                f"got {occ_stride}"
+            )
+        self.occ_stride = occ_stride
         self.grid = grid
         self.num_queries = num_queries
         self.backbone = ImageBackbone(dim)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
-        self.temporal_fusion = TemporalFusion(grid, dim) if temporal else None
+        if history < 0:
+            raise ValueError(
+                f"{type(self).__name__}: history must be >= 0 keyframes, got {history}"
+            )
+        self.history = history
+        self.history_bev = HistoryBEV(history, type(self).__name__) if history else None
+        self.temporal_fusion = TemporalFusion(grid, dim, history) if history else None
         # track
         classes = len(DETECTION_CLASSES)
         self.track = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), layers=2)
@@ -150,8 +166,8 @@ class UniADMini(EndToEndModel):
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
         bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
-        if self.temporal_fusion is not None:
-            prev = history_bev(self.backbone, self.bev, batch, type(self).__name__)
+        if self.history_bev is not None and self.temporal_fusion is not None:
+            prev = self.history_bev(self.backbone, self.bev, batch)
             bev = self.temporal_fusion(bev, prev, batch["prev2lidar"], batch["prev_valid"])
         tokens = bev_tokens(bev)
         b, q = img.shape[0], self.num_queries
@@ -179,13 +195,15 @@ class UniADMini(EndToEndModel):
         out["motion_trajs"] = trajs[:, :q]
         out["motion_scores"] = mode_scores[:, :q]
 
-        # occ: one query set per future frame, all frames in one batched attention
+        # occ: one query set per future frame, all frames in one batched attention, on a BEV
+        # pooled by occ_stride (UniAD's OccHead attends on a 4x downsampled BEV, then upsamples)
         occ_in = self.inject("motion_occ", standardise(mode_q[:, :q]))
         agent_tok = self.occ_agent(occ_in).amax(dim=2)  # [B, Q, D]
         frames = OCC_FRAMES
+        coarse = F.avg_pool2d(bev, self.occ_stride) if self.occ_stride > 1 else bev
         keys = (agent_tok.unsqueeze(1) + self.occ_time).flatten(0, 1)  # [B*F, Q, D]
-        cells = (tokens.unsqueeze(1) + self.occ_time).flatten(0, 1)  # [B*F, R*C, D]
-        occ_feat = self.occ_attn(cells, keys).transpose(1, 2).reshape(b * frames, *bev.shape[1:])
+        cells = (bev_tokens(coarse).unsqueeze(1) + self.occ_time).flatten(0, 1)  # [B*F, r*c, D]
+        occ_feat = self.occ_attn(cells, keys).transpose(1, 2).reshape(b * frames, *coarse.shape[1:])
         out["occ_logits"] = self.occ_head(occ_feat).view(b, frames, *self.grid.shape)
 
         # plan

@@ -28,7 +28,7 @@ from datamodules.spec import (
 )
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
-from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, TemporalFusion, history_bev
+from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, HistoryBEV, TemporalFusion
 from ma2t_pl.models.heatmap import (
     HeatmapQueries,
     PeakBoxHead,
@@ -96,9 +96,9 @@ class VADMini(EndToEndModel):
       (``plan_trajs_per_command [B, 3, 6, 2]``); ``plan_traj`` is the one of ``batch['command']``.
       Loss: L1 on the GT command's trajectory plus the collision term.
 
-    ``temporal=True`` fuses the previous keyframe's BEV (no gradients, aligned by ego motion;
-    needs ``data.history: 1``) into this frame's before every head, as UniAD's and VAD's temporal
-    BEV does: one frame shows where agents are, two how fast they move.
+    ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;
+    needs ``data.history: T``) into this frame's before every head, as UniAD's and VAD's temporal
+    BEV does: one frame shows where agents are, several how fast they move.
 
     Interface tensors are standardised (LayerNorm without affine) right before injection, so a
     feature noise budget means the same at every point.
@@ -122,13 +122,19 @@ class VADMini(EndToEndModel):
         num_map_queries: int = 32,
         modes: int = 6,
         heights: tuple[float, ...] = DEFAULT_HEIGHTS,
-        temporal: bool = False,
+        history: int = 0,
     ) -> None:
         super().__init__()
         self.grid = grid
         self.backbone = ImageBackbone(dim)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
-        self.temporal_fusion = TemporalFusion(grid, dim) if temporal else None
+        if history < 0:
+            raise ValueError(
+                f"{type(self).__name__}: history must be >= 0 keyframes, got {history}"
+            )
+        self.history = history
+        self.history_bev = HistoryBEV(history, type(self).__name__) if history else None
+        self.temporal_fusion = TemporalFusion(grid, dim, history) if history else None
         # det
         classes = len(DETECTION_CLASSES)
         self.det_queries = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), 2)
@@ -151,8 +157,8 @@ class VADMini(EndToEndModel):
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
         bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
-        if self.temporal_fusion is not None:
-            prev = history_bev(self.backbone, self.bev, batch, type(self).__name__)
+        if self.history_bev is not None and self.temporal_fusion is not None:
+            prev = self.history_bev(self.backbone, self.bev, batch)
             bev = self.temporal_fusion(bev, prev, batch["prev2lidar"], batch["prev_valid"])
         tokens = bev_tokens(bev)
         b = img.shape[0]
