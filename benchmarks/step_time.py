@@ -10,9 +10,13 @@ as the median of ``--repeats`` steps after ``--warmup`` steps, starting from the
 ``--precision bf16-mixed`` runs every step, inner loop included, under
 ``torch.autocast(<device>, dtype=torch.bfloat16)``, and the attack strength (the DWAA-weighted
 objective at the final noise minus the clean objective, measured before any timing with a fixed
-seed) is printed for float32 and for bf16 side by side::
+seed) is printed for float32 and for bf16 side by side. For each method with K > 1 steps, the
+time of one inner iteration (``pgd_attack`` with K = 1: forward, gradient to the noise,
+projection) gives the step's floor, ``1 + K x inner / clean``: what the step would cost if the
+final forward and the parameter update were free; a ratio near it has no waste to remove::
 
     python benchmarks/step_time.py [--dataroot DIR] [--precision bf16-mixed] [--repeats 5]
+        [--model-arg occ_stride=2] [--model-arg history=2]
 
 Without ``--dataroot`` a 2-scene synthetic dataroot at the default image size is generated in a
 temporary folder; the batch is the first train batch of ``NuScenesDataModule`` (batch 4).
@@ -27,6 +31,7 @@ import statistics
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -91,6 +96,15 @@ def train_step(
     optimizer.step()
 
 
+def inner_step(
+    model: EndToEndModel, batch: dict[str, Any], adversary: AdversaryConfig, bf16: bool
+) -> None:
+    """One PGD iteration: forward with the noise, gradient to the noise only, projection."""
+    weights = dict.fromkeys(model.module_names, 1.0)
+    with autocast(batch["img"].device, bf16), attack_mode(model, adversary.bn_mode):
+        pgd_attack(model, batch, adversary, weights)
+
+
 def attack_strength(
     model: EndToEndModel, batch: dict[str, Any], adversary: AdversaryConfig, bf16: bool
 ) -> float:
@@ -130,14 +144,16 @@ def dataroot_or_synthetic(dataroot: Path | None) -> Iterator[tuple[Path, str]]:
         yield root, "v1.0-mini"
 
 
-def first_batch(dataroot: Path | None, version: str | None, batch_size: int) -> dict[str, Any]:
+def first_batch(
+    dataroot: Path | None, version: str | None, batch_size: int, history: int = 0
+) -> dict[str, Any]:
     with (
         dataroot_or_synthetic(dataroot) as (root, default_version),
         tempfile.TemporaryDirectory() as cache,
     ):
         dm = NuScenesDataModule(
             str(root), version or default_version, batch_size=batch_size, num_workers=0,
-            cache_dir=cache, val_scenes=1,
+            cache_dir=cache, val_scenes=1, history=history,
         )  # fmt: skip
         dm.prepare_data()
         dm.setup("fit")
@@ -156,23 +172,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--model-arg", action="append", default=[], metavar="KEY=VALUE",
+        help="a model constructor argument (YAML value), e.g. occ_stride=2 or history=2; "
+        "history also sets the data's history",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    model_args: dict[str, Any] = {}
+    for item in args.model_arg:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--model-arg expects KEY=VALUE, got {item!r}")
+        model_args[key] = yaml.safe_load(value)
     if args.repeats < 1 or args.warmup < 0:
         parser.error("--repeats must be >= 1 and --warmup >= 0")
     methods = ["clean", *[m for m in args.methods if m != "clean"]]
     bf16 = args.precision == "bf16-mixed"
     device = torch.device(args.device)
 
-    batch = first_batch(args.dataroot, args.version, args.batch_size)
+    history = int(model_args.get("history", 0))
+    batch = first_batch(args.dataroot, args.version, args.batch_size, history)
     batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
     torch.manual_seed(0)
-    model = MODELS[args.model]().to(device)
+    model = MODELS[args.model](**model_args).to(device)
     if args.checkpoint is not None:
         load_model_weights(model, args.checkpoint)
     model.train()
     initial = copy.deepcopy(model.state_dict())
     print(
-        f"model {args.model}, batch {tuple(batch['img'].shape)}, precision {args.precision}, "
+        f"model {args.model} {model_args or ''}, batch {tuple(batch['img'].shape)}, "
+        f"precision {args.precision}, "
         f"device {device}, {torch.get_num_threads()} threads, "
         f"median of {args.repeats} after {args.warmup} warm-up"
     )
@@ -196,6 +225,13 @@ def main(argv: list[str] | None = None) -> None:
         results[method] = median_step_time(step, args.warmup, args.repeats)
         ratio = results[method] / results["clean"]
         steps = "" if adversary is None else f" (K={adversary.steps}, {len(adversary.points)} pts)"
+        if adversary is not None and adversary.steps > 1:
+            one = replace(adversary, steps=1)
+            inner = median_step_time(
+                lambda o=one: inner_step(model, batch, o, bf16), args.warmup, args.repeats
+            )
+            floor = 1 + adversary.steps * inner / results["clean"]
+            strength += f"   inner step {inner:.3f} s, floor x{floor:.2f}"
         print(
             f"{method:>6}{steps:<16} {results[method]:8.3f} s  x{ratio:5.2f}{strength}", flush=True
         )

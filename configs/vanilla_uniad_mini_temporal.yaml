@@ -30,6 +30,7 @@ model:
     class_path: ma2t_pl.models.UniADMini
     init_args:
       history: 2            # the two previous keyframes' BEV (1 s), aligned by ego motion
+      occ_stride: 2         # occupancy attends on a 2x pooled BEV: pays for the history
   lr: 0.002
   weight_decay: 0.01
   warmup_steps: 100

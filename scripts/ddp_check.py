@@ -173,5 +173,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 if __name__ == "__main__":
     arguments = parse(sys.argv[1:])
-    for name in arguments.modes:
-        fit(name, arguments)
+    try:
+        for name in arguments.modes:
+            fit(name, arguments)
+    finally:
+        # gloo's threads may abort the process at interpreter exit otherwise (exit -6)
+        if dist.is_initialized():
+            dist.destroy_process_group()

@@ -186,5 +186,20 @@ def parse(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def leave_process_group() -> None:
+    """Tear the gloo group down before the interpreter exits.
+
+    Left to interpreter shutdown, gloo's worker threads are sometimes still alive when their
+    ``std::thread`` objects are destroyed, which aborts the process ("terminate called without
+    an active exception", exit -6) after all its work is done.
+    """
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
 if __name__ == "__main__":
-    sys.exit(main(parse(sys.argv[1:])))
+    try:
+        code = main(parse(sys.argv[1:]))
+    finally:
+        leave_process_group()
+    sys.exit(code)

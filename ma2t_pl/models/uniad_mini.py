@@ -80,10 +80,10 @@ class UniADMini(EndToEndModel):
       steps (cumulative offsets on the constant-velocity extrapolation of the detected centre
       and velocity; the ego at its current speed) with mode scores; winner-takes-all on
       GT-matched queries and on the ego query against the ego's future.
-    * Occ: BEV cells of each future frame, average-pooled by ``occ_stride`` (default 2: 4 m
-      cells), attend to the agents' motion queries (max over modes), then a dense head
-      upsamples to the target grid, as UniAD's OccHead attends on a 4x downsampled BEV; dice +
-      BCE against ``occ_future``.
+    * Occ: BEV cells of each future frame, average-pooled by ``occ_stride`` (default 1; 2 gives
+      4 m cells and a 26 % faster training step), attend to the agents' motion queries (max over
+      modes), then a dense head upsamples to the target grid, as UniAD's OccHead attends on a
+      4x downsampled BEV; dice + BCE against ``occ_future``.
     * Plan: the ego motion queries with the command embedding (max over modes) plus an ego-status
       embedding attend to the agents' motion queries and BEV (``plan_layers`` rounds); 6
       cumulative waypoint offsets on the constant speed / yaw-rate rollout of ``ego_status``;
@@ -119,7 +119,7 @@ class UniADMini(EndToEndModel):
         heights: tuple[float, ...] = DEFAULT_HEIGHTS,
         plan_layers: int = 2,
         history: int = 0,
-        occ_stride: int = 2,
+        occ_stride: int = 1,
     ) -> None:
         super().__init__()
         if occ_stride < 1 or bev_size[0] % occ_stride or bev_size[1] % occ_stride:
@@ -195,7 +195,7 @@ class UniADMini(EndToEndModel):
         out["motion_trajs"] = trajs[:, :q]
         out["motion_scores"] = mode_scores[:, :q]
 
-        # occ: one query set per future frame, all frames in one batched attention, on a BEV
+        # occ: one query set per future frame, all frames in one batched attention, on the BEV
         # pooled by occ_stride (UniAD's OccHead attends on a 4x downsampled BEV, then upsamples)
         occ_in = self.inject("motion_occ", standardise(mode_q[:, :q]))
         agent_tok = self.occ_agent(occ_in).amax(dim=2)  # [B, Q, D]

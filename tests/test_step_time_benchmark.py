@@ -1,0 +1,27 @@
+"""The step-time benchmark runs and prints every figure it promises (it is not a timed test)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from benchmarks import step_time
+
+
+def test_prints_clean_and_ma2t_with_the_floor(capsys: pytest.CaptureFixture[str]):
+    step_time.main(
+        ["--methods", "ma2t", "--repeats", "1", "--warmup", "0", "--model-arg", "dim=16",
+         "--model-arg", "num_queries=8", "--model-arg", "history=1"]
+    )  # fmt: skip
+    out = capsys.readouterr().out
+    assert "{'dim': 16, 'num_queries': 8, 'history': 1}" in out
+    assert re.search(r"clean\s+\d+\.\d+ s\s+x 1\.00", out)
+    line = re.search(r"ma2t \(K=5, 5 pts\)\s+(\d+\.\d+) s\s+x\s*(\d+\.\d+).*floor x(\d+\.\d+)", out)
+    assert line, out
+    assert float(line.group(3)) > 1.0
+
+
+def test_a_malformed_model_argument_is_named():
+    with pytest.raises(SystemExit):
+        step_time.main(["--model-arg", "occ_stride"])
