@@ -9,7 +9,9 @@ config (the method's file from ``configs/`` with the preset's data, schedule and
 in) to ``<out>/configs/<job>.yaml`` and runs ``ma2t fit --config`` on it, so any run of an
 experiment can be repeated or moved to a cluster on its own with that one file. Under DDP (e.g.
 ``srun`` with several tasks) every rank runs every step; only rank 0 writes result files, and
-which steps to skip is decided once, before any runs, so all ranks agree.
+which steps to skip is decided once, before any runs, so all ranks agree. Single processes
+claim each step right before running it (``running.lock``), so several experiment commands
+can share one output folder and its common steps.
 """
 
 from __future__ import annotations
@@ -377,22 +379,106 @@ def unique_jobs(jobs: Sequence[Job]) -> dict[str, Job]:
     return unique
 
 
+def _single_process() -> bool:
+    """True unless this process is one rank of several (torchrun, srun, Lightning's launcher)."""
+    sizes = (os.environ.get(k, "1") for k in ("WORLD_SIZE", "SLURM_NTASKS", "LOCAL_WORLD_SIZE"))
+    return all(int(size) <= 1 for size in sizes if size.isdigit())
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+class JobClaim:
+    """``running.lock`` beside a job's result file: one process runs a job, others wait for it.
+
+    Two ``ma2t experiment`` processes on one output folder (e.g. one per core) may share jobs
+    (every experiment starts from the vanilla run). The first to reach a job creates the lock
+    (``O_EXCL``) with its host and pid; the other waits for the result file. A lock whose
+    process is gone (same host, pid not alive: a killed run) is taken over, so an interrupted
+    experiment still resumes. A lock of another host cannot be checked: the waiting process
+    says which file to delete if that host's run is dead.
+    """
+
+    poll_s: float = 10.0  # how often a waiting process looks again
+
+    def __init__(self, done_file: Path) -> None:
+        self.lock = done_file.with_name("running.lock")
+        self.done_file = done_file
+        self.held = False
+
+    def acquire(self) -> bool:
+        """True if this process now holds the job; False if it finished meanwhile elsewhere."""
+        self.lock.parent.mkdir(parents=True, exist_ok=True)
+        host = os.uname().nodename
+        warned = False
+        while True:
+            if self.done_file.exists():
+                return False
+            try:
+                fd = os.open(self.lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                owner = self._owner()
+                if owner is not None and owner[0] == host and not _pid_alive(owner[1]):
+                    self.lock.unlink(missing_ok=True)  # its process was killed: take it over
+                    continue
+                if not warned:
+                    print(
+                        f"waiting for {self.done_file.parent.name}: run by {owner} "
+                        f"({self.lock}; delete it if that run is dead)",
+                        flush=True,
+                    )
+                    warned = True
+                time.sleep(self.poll_s)
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{host} {os.getpid()}\n")
+            self.held = True
+            return True
+
+    def _owner(self) -> tuple[str, int] | None:
+        try:
+            host, pid = self.lock.read_text().split()
+            return host, int(pid)
+        except (OSError, ValueError):
+            return None  # being written, or unreadable: wait and look again
+
+    def release(self) -> None:
+        if self.held:
+            self.lock.unlink(missing_ok=True)
+            self.held = False
+
+
 def run_jobs(jobs: Sequence[Job], ws: Workspace, log: Any = print) -> dict[str, dict[str, Any]]:
     """Run the jobs not finished yet, in order; returns every job's record by name.
 
-    A job name may appear in several experiments; it runs once. Which jobs to skip is decided
-    before the first one runs, so every rank of a multi-process run takes the same decisions.
+    A job name may appear in several experiments; it runs once. In a single process, each job
+    is claimed right before it runs (:class:`JobClaim`), so parallel experiment processes on
+    one output folder never run a job twice. Under DDP, which jobs to skip is decided before
+    the first one runs, so every rank takes the same decisions.
     """
     unique = unique_jobs(jobs)
+    single = _single_process()
     finished = {name for name, job in unique.items() if job.done_file(ws).exists()}
     records: dict[str, dict[str, Any]] = {}
     for k, (name, job) in enumerate(unique.items(), start=1):
         kind = type(job).__name__.removesuffix("Job").lower()
-        if name in finished:
+        claim = JobClaim(job.done_file(ws)) if single else None
+        if name in finished or (claim is not None and not claim.acquire()):
             log(f"[{k}/{len(unique)}] {kind} {name}: done, skipped")
         else:
             log(f"[{k}/{len(unique)}] {kind} {name}: running")
-            job.run(ws)
+            try:
+                job.run(ws)
+            finally:
+                if claim is not None:
+                    claim.release()
         if not job.done_file(ws).exists() and rank_zero_only.rank == 0:
             raise RuntimeError(f"job {name} finished without writing {job.done_file(ws)}")
         if rank_zero_only.rank == 0:

@@ -1,0 +1,95 @@
+"""Parallel experiment processes on one output folder run each shared job once."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from ma2t_pl.experiments import get_preset
+from ma2t_pl.experiments.jobs import JobClaim, Workspace, run_jobs
+
+
+@dataclass(frozen=True)
+class CountingJob:
+    """A job that records each run and writes its result file."""
+
+    name: str
+    runs: Path
+
+    def done_file(self, ws: Workspace) -> Path:
+        return ws.root / self.name / "done.json"
+
+    def run(self, ws: Workspace) -> None:
+        with self.runs.open("a") as f:
+            f.write(f"{self.name}\n")
+        self.done_file(ws).parent.mkdir(parents=True, exist_ok=True)
+        self.done_file(ws).write_text(json.dumps({"name": self.name}))
+
+
+@pytest.fixture
+def single_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    for key in ("WORLD_SIZE", "SLURM_NTASKS", "LOCAL_WORLD_SIZE"):
+        monkeypatch.delenv(key, raising=False)
+    monkeypatch.setattr(JobClaim, "poll_s", 0.05)
+
+
+def _workspace(tmp_path: Path) -> Workspace:
+    return Workspace(tmp_path / "out", get_preset("tiny"))
+
+
+def test_a_job_another_live_process_runs_is_waited_for_not_rerun(tmp_path, single_process):
+    ws = _workspace(tmp_path)
+    job = CountingJob("vanilla", tmp_path / "runs.txt")
+    owner = subprocess.Popen(["sleep", "30"])
+    try:
+        lock = job.done_file(ws).with_name("running.lock")
+        lock.parent.mkdir(parents=True)
+        lock.write_text(f"{os.uname().nodename} {owner.pid}\n")
+        result: dict = {}
+        waiter = threading.Thread(
+            target=lambda: result.update(run_jobs([job], ws, log=lambda _: None))
+        )
+        waiter.start()
+        time.sleep(0.3)
+        assert waiter.is_alive() and not (tmp_path / "runs.txt").exists()
+        job.run(ws)  # the other process finishes the job
+        lock.unlink()
+        waiter.join(timeout=10)
+        assert not waiter.is_alive()
+        assert (tmp_path / "runs.txt").read_text() == "vanilla\n"  # ran once, by the owner
+        assert result["vanilla"] == {"name": "vanilla"}
+    finally:
+        owner.kill()
+        owner.wait()
+
+
+def test_the_lock_of_a_killed_run_is_taken_over_and_released(tmp_path, single_process):
+    ws = _workspace(tmp_path)
+    job = CountingJob("vanilla", tmp_path / "runs.txt")
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    lock = job.done_file(ws).with_name("running.lock")
+    lock.parent.mkdir(parents=True)
+    lock.write_text(f"{os.uname().nodename} {dead.pid}\n")
+    run_jobs([job], ws, log=lambda _: None)
+    assert (tmp_path / "runs.txt").read_text() == "vanilla\n"
+    assert not lock.exists()
+
+
+def test_two_parallel_workers_share_the_jobs_without_running_one_twice(tmp_path, single_process):
+    ws = _workspace(tmp_path)
+    runs = tmp_path / "runs.txt"
+    jobs = [CountingJob(f"job{i}", runs) for i in range(20)]
+    workers = [threading.Thread(target=run_jobs, args=(jobs, ws, lambda _: None)) for _ in "ab"]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join(timeout=30)
+    assert sorted(runs.read_text().split()) == sorted(j.name for j in jobs)
