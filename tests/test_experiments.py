@@ -124,6 +124,22 @@ def test_unknown_names_are_refused_with_the_known_ones(capsys: pytest.CaptureFix
     with pytest.raises(SystemExit):
         main(["experiment", "main-table", "--preset", "huge"])
     assert "tiny, small, paper" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["experiment", "main-table", "--models", "uniad"])
+    assert "--models must name models of uniad_mini, vad_mini" in capsys.readouterr().err
+
+
+def test_models_option_tabulates_other_models_in_the_same_folder(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+):
+    main(
+        ["experiment", "main-table", "--preset", "small", "--models", "vad_mini", "--dry-run",
+         "--out", str(tmp_path)]
+    )  # fmt: skip
+    steps = capsys.readouterr().out
+    assert "ma2t_vad_mini_s0" in steps and "ma2t_uniad_mini_s0" not in steps
+    # the cross-architecture transfer source is the other model's vanilla run
+    assert "vanilla_uniad_mini_s0" in steps
 
 
 @pytest.mark.parametrize("preset", list(PRESETS))

@@ -12,6 +12,7 @@ trains with DDP.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,10 @@ from ma2t_pl.experiments.jobs import (
     run_jobs,
     unique_jobs,
 )
-from ma2t_pl.experiments.presets import PRESETS, get_preset
+from ma2t_pl.experiments.presets import PRESETS, Preset, get_preset
+from ma2t_pl.models.registry import MODELS
+
+MODEL_NAMES: tuple[str, ...] = tuple(MODELS)
 
 
 def experiment_parser() -> argparse.ArgumentParser:
@@ -36,6 +40,11 @@ def experiment_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("names", nargs="*", help=f"experiments: {', '.join(EXPERIMENTS)} or all")
     p.add_argument("--preset", default="small", help=f"one of {', '.join(PRESETS)}")
+    p.add_argument(
+        "--models",
+        help="comma-separated models the tables are of, instead of the preset's "
+        f"(of {', '.join(MODEL_NAMES)}), e.g. vad_mini for VAD-mini's main table",
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder (experiments/<preset>)")
     p.add_argument("--accelerator", default="auto")
     p.add_argument("--devices", default="1", help="devices per node for every run")
@@ -60,6 +69,8 @@ def experiment_main(args: list[str]) -> dict[str, Any]:
     names = list(EXPERIMENTS) if ns.names == ["all"] else ns.names
     try:
         preset = get_preset(ns.preset)
+        if ns.models:
+            preset = with_models(preset, ns.models)
         experiments = [get_experiment(n, preset) for n in names]
     except ValueError as err:
         parser.error(str(err))
@@ -89,6 +100,15 @@ def experiment_main(args: list[str]) -> dict[str, Any]:
         print(f"wrote {path}" + "".join(f", {f}" for f in figures))
         written[exp.name] = path
     return written
+
+
+def with_models(preset: Preset, models: str) -> Preset:
+    """The preset with its tables over ``models`` (runs stay in the same output folder)."""
+    names = tuple(m.strip() for m in models.split(",") if m.strip())
+    unknown = [m for m in names if m not in MODEL_NAMES]
+    if unknown or not names:
+        raise ValueError(f"--models must name models of {', '.join(MODEL_NAMES)}, got {models!r}")
+    return replace(preset, models=names)
 
 
 def finished_records(jobs: list[Any], ws: Workspace) -> dict[str, dict[str, Any]]:
