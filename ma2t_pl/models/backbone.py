@@ -1,4 +1,4 @@
-"""The small image CNN both mini models share: six camera images in, stride-8 feature maps out."""
+"""The small image CNN both mini models share: six camera images in, stride-8 (or 4) features out."""
 
 from __future__ import annotations
 
@@ -22,22 +22,26 @@ def conv_block(c_in: int, c_out: int, stride: int) -> nn.Sequential:
 
 
 class ImageBackbone(nn.Module):
-    """Per-camera features at 1/8 of the image size, ``dim`` channels.
+    """Per-camera features at 1/``stride`` of the image size, ``dim`` channels.
 
-    Input ``[B, N, 3, H, W]`` with pixels in [0, 1]; output ``[B, N, dim, H/8, W/8]`` (rounded up).
+    Input ``[B, N, 3, H, W]`` with pixels in [0, 1]; output ``[B, N, dim, H/s, W/s]`` (rounded
+    up). ``stride=4`` keeps the last downsampling out: on 128 x 72 images a feature pixel then
+    spans about 0.8 m at 20 m instead of 1.5 m, what localising and timing a moving agent needs,
+    for about 3x the backbone's cost.
     """
 
-    stride = 8
-
-    def __init__(self, dim: int = 64, widths: tuple[int, int] = (24, 48)) -> None:
+    def __init__(self, dim: int = 64, widths: tuple[int, int] = (24, 48), stride: int = 8) -> None:
         super().__init__()
+        if stride not in (4, 8):
+            raise ValueError(f"ImageBackbone: stride must be 4 or 8, got {stride}")
+        self.stride = stride
         self.register_buffer("mean", torch.tensor(PIXEL_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(PIXEL_STD).view(1, 3, 1, 1), persistent=False)
         w1, w2 = widths
         self.layers = nn.Sequential(
             conv_block(3, w1, 2),
             conv_block(w1, w2, 2),
-            conv_block(w2, dim, 2),
+            conv_block(w2, dim, 2 if stride == 8 else 1),
             conv_block(dim, dim, 1),
         )
 

@@ -91,7 +91,8 @@ class UniADMini(EndToEndModel):
 
     ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;
     needs ``data.history: T``) into this frame's before every head, as UniAD's and VAD's temporal
-    BEV does: one frame shows where agents are, several how fast they move.
+    BEV does: one frame shows where agents are, several how fast they move. ``image_stride=4``
+    gives the image backbone twice the feature resolution (default 8).
 
     Every interface tensor is standardised (LayerNorm without affine: zero mean, unit variance per
     token) right before its injection point, so a feature noise budget such as linf 0.1 is the
@@ -119,6 +120,7 @@ class UniADMini(EndToEndModel):
         heights: tuple[float, ...] = DEFAULT_HEIGHTS,
         plan_layers: int = 2,
         history: int = 0,
+        image_stride: int = 8,
         occ_stride: int = 1,
     ) -> None:
         super().__init__()
@@ -130,7 +132,7 @@ class UniADMini(EndToEndModel):
         self.occ_stride = occ_stride
         self.grid = grid
         self.num_queries = num_queries
-        self.backbone = ImageBackbone(dim)
+        self.backbone = ImageBackbone(dim, stride=image_stride)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
         if history < 0:
             raise ValueError(

@@ -98,7 +98,8 @@ class VADMini(EndToEndModel):
 
     ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;
     needs ``data.history: T``) into this frame's before every head, as UniAD's and VAD's temporal
-    BEV does: one frame shows where agents are, several how fast they move.
+    BEV does: one frame shows where agents are, several how fast they move. ``image_stride=4``
+    gives the image backbone twice the feature resolution (default 8).
 
     Interface tensors are standardised (LayerNorm without affine) right before injection, so a
     feature noise budget means the same at every point.
@@ -123,10 +124,11 @@ class VADMini(EndToEndModel):
         modes: int = 6,
         heights: tuple[float, ...] = DEFAULT_HEIGHTS,
         history: int = 0,
+        image_stride: int = 8,
     ) -> None:
         super().__init__()
         self.grid = grid
-        self.backbone = ImageBackbone(dim)
+        self.backbone = ImageBackbone(dim, stride=image_stride)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
         if history < 0:
             raise ValueError(

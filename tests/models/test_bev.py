@@ -6,8 +6,10 @@ import pytest
 import torch
 
 from datamodules.spec import CAMERA_NAMES, BEVGrid
+from ma2t_pl.models.backbone import ImageBackbone
 from ma2t_pl.models.bev import BEVEncoder, bev_cell_centres, lift_features, project_points
-from tests.fake_batch import nuscenes_like_rig
+from ma2t_pl.models.registry import build_model
+from tests.fake_batch import make_batch, nuscenes_like_rig
 
 
 def camera_index_features(height: int = 9, width: int = 16) -> torch.Tensor:
@@ -60,3 +62,20 @@ def test_encoder_rejects_mismatched_calibration() -> None:
     encoder = BEVEncoder(BEVGrid(), dim=16, size=(8, 8))
     with pytest.raises(ValueError, match="lidar2img"):
         encoder(torch.zeros(1, 6, 16, 9, 16), torch.zeros(1, 5, 4, 4), (72, 128))
+
+
+@pytest.mark.parametrize(("stride", "size"), [(8, (9, 16)), (4, (18, 32))])
+def test_backbone_stride_sets_the_feature_resolution(stride: int, size: tuple[int, int]) -> None:
+    backbone = ImageBackbone(16, stride=stride)
+    assert backbone(torch.rand(1, 2, 3, 72, 128)).shape == (1, 2, 16, *size)
+
+
+@pytest.mark.parametrize("name", ["uniad_mini", "vad_mini"])
+def test_a_stride_4_model_trains_like_the_default(name: str) -> None:
+    model = build_model(name, dim=16, num_queries=8, bev_size=(16, 16), image_stride=4)
+    losses = model(make_batch(1)).losses
+    sum(losses.values()).backward()
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert model.backbone.layers[0][0].weight.grad is not None
+    with pytest.raises(ValueError, match="stride must be 4 or 8"):
+        ImageBackbone(16, stride=2)
