@@ -15,12 +15,18 @@ trainer:
       save_dir: runs
       name: p1_uniad_mini
   callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # best by val planning L2
       init_args:
         monitor: val/plan_l2_at_avg
         mode: min
-        save_last: true
         filename: best-{epoch:02d}
+        dirpath: runs/p1_uniad_mini/checkpoints
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt: the latest epoch
+      init_args:
+        monitor: null
+        save_top_k: 1
+        filename: last
+        enable_version_counter: false
         dirpath: runs/p1_uniad_mini/checkpoints
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:

@@ -166,7 +166,7 @@ class TrainJob:
             args = cb.setdefault("init_args", {})
             if cb["class_path"].endswith("ModelCheckpoint"):
                 args["dirpath"] = str(ws.runs / self.name / "checkpoints")
-                if self.every_epoch:
+                if self.every_epoch and args.get("filename") != "last":
                     args.update(
                         filename="epoch-{epoch:02d}",
                         auto_insert_metric_name=False,
