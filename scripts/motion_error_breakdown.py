@@ -16,6 +16,7 @@ one whose ``velocity_error`` is of the order of the true speed cannot see motion
 
     python scripts/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
         [--history 2]   # a model trained with history: 2 (and data.history: 2)
+        [--split train] [--model-arg image_stride=4]
 """
 
 from __future__ import annotations
@@ -24,8 +25,10 @@ import argparse
 from pathlib import Path
 
 import torch
+import yaml
+from torch.utils.data import DataLoader
 
-from datamodules.datamodule import NuScenesDataModule
+from datamodules.datamodule import NuScenesDataModule, collate_samples
 from datamodules.spec import KEYFRAME_HZ
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors
@@ -89,22 +92,45 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--dataroot", help="nuScenes dataroot (default: the embedded synthetic one)"
     )
-    parser.add_argument("--batches", type=int, default=0, help="val batches to use (0: all)")
+    parser.add_argument("--version", default="v1.0-trainval", help="the dataroot's table folder")
+    parser.add_argument("--val-scenes", type=int, default=8, help="val scenes (the data's split)")
+    parser.add_argument("--batches", type=int, default=0, help="batches to use (0: all)")
     parser.add_argument(
         "--history", type=int, default=0, help="previous keyframes of a temporal model (0: none)"
     )
+    parser.add_argument(
+        "--split", choices=("val", "train"), default="val",
+        help="train: the same figures on training samples (in order), to tell under- from overfitting",
+    )  # fmt: skip
+    parser.add_argument(
+        "--model-arg", action="append", default=[], metavar="KEY=VALUE",
+        help="another model constructor argument (YAML value), e.g. image_stride=4",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    model = MODELS[args.model](history=args.history)
+    extra = {}
+    for item in args.model_arg:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--model-arg expects KEY=VALUE, got {item!r}")
+        extra[key] = yaml.safe_load(value)
+    model = MODELS[args.model](history=args.history, **extra)
     load_model_weights(model, args.checkpoint)
     model.eval()
-    dm = NuScenesDataModule(args.dataroot, batch_size=4, num_workers=0, history=args.history)
+    dm = NuScenesDataModule(
+        args.dataroot, args.version, batch_size=4, num_workers=0, history=args.history,
+        val_scenes=args.val_scenes,
+    )  # fmt: skip
     dm.prepare_data()
-    dm.setup("validate")
-    batches = dm.val_dataloader()
+    dm.setup("fit" if args.split == "train" else "validate")
+    if args.split == "train":
+        assert dm.train_set is not None
+        batches = DataLoader(dm.train_set, batch_size=4, collate_fn=collate_samples)
+    else:
+        batches = dm.val_dataloader()
     if args.batches > 0:
         batches = (batch for i, batch in zip(range(args.batches), batches, strict=False))
     rows = breakdown(model, batches)
-    print(f"{args.model} {args.checkpoint}: {len(rows['min_ade'])} matched agents")
+    print(f"{args.model} {args.checkpoint} ({args.split}): {len(rows['min_ade'])} matched agents")
     for name, values in rows.items():
         print(f"{name:>26}  mean {values.mean():7.3f}  median {values.median():7.3f}")
 

@@ -39,3 +39,26 @@ def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
     # moved by truth - detection = -0.5 m in x: the car's mode 0 (+1 m) is then 0.5 m off
     # everywhere, its mode 1 0.5 m off at 11 steps and 2.5 m at the last: min ADE 0.5
     assert float(rows["min_ade_at_true_centre"][0]) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("split", ["val", "train"])
+def test_the_script_runs_on_a_checkpoint_and_a_split(
+    split: str, small_dataroot, tmp_path, monkeypatch, capsys
+):
+    from ma2t_pl.models import VADMini
+
+    monkeypatch.setenv("MA2T_CACHE", str(tmp_path / "cache"))
+    torch.manual_seed(0)
+    tiny = {"dim": 8, "num_queries": 8, "bev_size": (8, 8), "image_stride": 4, "history": 1}
+    model = VADMini(**tiny)
+    ckpt = tmp_path / "tiny.ckpt"
+    torch.save({"state_dict": {f"model.{k}": v for k, v in model.state_dict().items()}}, ckpt)
+    args = [
+        "--model", "vad_mini", "--checkpoint", str(ckpt), "--dataroot", str(small_dataroot),
+        "--version", "v1.0-mini", "--val-scenes", "1", "--batches", "1", "--split", split,
+        "--history", "1", "--model-arg", "dim=8", "--model-arg", "num_queries=8",
+        "--model-arg", "bev_size=[8, 8]", "--model-arg", "image_stride=4",
+    ]  # fmt: skip
+    load_script().main(args)
+    out = capsys.readouterr().out
+    assert f"({split}):" in out and "velocity_error" in out
