@@ -47,6 +47,7 @@ model:
   clean_loss_weight: 0.0
   adversary:
     points:
+      img: {norm: linf, eps: 0.031373}       # 8/255 in [0, 1] pixels (public code), as UniAD-mini's
       det: {norm: linf, eps: 0.1}
       map: {norm: linf, eps: 0.1}
       motion: {norm: linf, eps: 0.1}
