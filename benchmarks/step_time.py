@@ -45,6 +45,7 @@ from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.models import UniADMini, VADMini
+from ma2t_pl.models.registry import parse_model_args
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 METHODS = ("clean", "ma2t", "fat", "p1", "p2", "pinf")
@@ -178,12 +179,10 @@ def main(argv: list[str] | None = None) -> None:
         "history also sets the data's history",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    model_args: dict[str, Any] = {}
-    for item in args.model_arg:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            parser.error(f"--model-arg expects KEY=VALUE, got {item!r}")
-        model_args[key] = yaml.safe_load(value)
+    try:
+        model_args = parse_model_args(args.model_arg)
+    except ValueError as err:
+        parser.error(str(err))
     if args.repeats < 1 or args.warmup < 0:
         parser.error("--repeats must be >= 1 and --warmup >= 0")
     methods = ["clean", *[m for m in args.methods if m != "clean"]]

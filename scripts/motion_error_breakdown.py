@@ -25,7 +25,6 @@ import argparse
 from pathlib import Path
 
 import torch
-import yaml
 from torch.utils.data import DataLoader
 
 from datamodules.datamodule import NuScenesDataModule, collate_samples
@@ -33,6 +32,7 @@ from datamodules.spec import KEYFRAME_HZ
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors
 from ma2t_pl.models import UniADMini, VADMini
+from ma2t_pl.models.registry import parse_model_args
 
 MODELS = {"uniad_mini": UniADMini, "vad_mini": VADMini}
 
@@ -107,12 +107,10 @@ def main(argv: list[str] | None = None) -> None:
         help="another model constructor argument (YAML value), e.g. image_stride=4",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    extra = {}
-    for item in args.model_arg:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            parser.error(f"--model-arg expects KEY=VALUE, got {item!r}")
-        extra[key] = yaml.safe_load(value)
+    try:
+        extra = parse_model_args(args.model_arg)
+    except ValueError as err:
+        parser.error(str(err))
     model = MODELS[args.model](history=args.history, **extra)
     load_model_weights(model, args.checkpoint)
     model.eval()

@@ -30,8 +30,6 @@ from ma2t_pl.experiments.jobs import (
 from ma2t_pl.experiments.presets import PRESETS, Preset, get_preset
 from ma2t_pl.models.registry import MODELS
 
-MODEL_NAMES: tuple[str, ...] = tuple(MODELS)
-
 
 def experiment_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -43,7 +41,7 @@ def experiment_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--models",
         help="comma-separated models the tables are of, instead of the preset's "
-        f"(of {', '.join(MODEL_NAMES)}), e.g. vad_mini for VAD-mini's main table",
+        f"(of {', '.join(MODELS)}), e.g. vad_mini for VAD-mini's main table",
     )
     p.add_argument("--out", type=Path, default=None, help="output folder (experiments/<preset>)")
     p.add_argument("--accelerator", default="auto")
@@ -105,9 +103,9 @@ def experiment_main(args: list[str]) -> dict[str, Any]:
 def with_models(preset: Preset, models: str) -> Preset:
     """The preset with its tables over ``models`` (runs stay in the same output folder)."""
     names = tuple(m.strip() for m in models.split(",") if m.strip())
-    unknown = [m for m in names if m not in MODEL_NAMES]
+    unknown = [m for m in names if m not in MODELS]
     if unknown or not names:
-        raise ValueError(f"--models must name models of {', '.join(MODEL_NAMES)}, got {models!r}")
+        raise ValueError(f"--models must name models of {', '.join(MODELS)}, got {models!r}")
     return replace(preset, models=names)
 
 

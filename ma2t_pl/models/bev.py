@@ -252,3 +252,29 @@ class HistoryBEV(nn.Module):
         value = out.view(img.shape[0], self.frames, *out.shape[1:])
         self._img, self._key, self._value = img, key, value
         return value
+
+
+def temporal_parts(
+    grid: BEVGrid, dim: int, history: int, model: str
+) -> tuple[HistoryBEV | None, TemporalFusion | None]:
+    """A model's ``(history_bev, temporal_fusion)`` for ``history`` previous keyframes (0: none)."""
+    if history < 0:
+        raise ValueError(f"{model}: history must be >= 0 keyframes, got {history}")
+    if history == 0:
+        return None, None
+    return HistoryBEV(history, model), TemporalFusion(grid, dim, history)
+
+
+def fuse_history(
+    bev: Tensor,
+    history_bev: HistoryBEV | None,
+    fusion: TemporalFusion | None,
+    backbone: nn.Module,
+    encoder: BEVEncoder,
+    batch: Mapping[str, Any],
+) -> Tensor:
+    """This frame's BEV with the history fused in; unchanged for a single-frame model."""
+    if history_bev is None or fusion is None:
+        return bev
+    prev = history_bev(backbone, encoder, batch)
+    return fusion(bev, prev, batch["prev2lidar"], batch["prev_valid"])

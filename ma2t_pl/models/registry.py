@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
+
+import yaml
 
 from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.models.uniad_mini import UniADMini
@@ -19,3 +22,14 @@ def build_model(name: str, **kwargs: Any) -> EndToEndModel:
     except KeyError:
         raise KeyError(f"unknown model {name!r}; known: {', '.join(sorted(MODELS))}") from None
     return cls(**kwargs)
+
+
+def parse_model_args(items: Iterable[str]) -> dict[str, Any]:
+    """``["dim=16", "bev_size=[8, 8]"]`` -> constructor kwargs (values read as YAML)."""
+    kwargs: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--model-arg expects KEY=VALUE, got {item!r}")
+        kwargs[key] = yaml.safe_load(value)
+    return kwargs

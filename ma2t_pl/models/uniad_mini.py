@@ -25,7 +25,7 @@ from datamodules.spec import (
 )
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
-from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, HistoryBEV, TemporalFusion
+from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, fuse_history, temporal_parts
 from ma2t_pl.models.heatmap import (
     HeatmapQueries,
     PeakBoxHead,
@@ -134,13 +134,9 @@ class UniADMini(EndToEndModel):
         self.num_queries = num_queries
         self.backbone = ImageBackbone(dim, stride=image_stride)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
-        if history < 0:
-            raise ValueError(
-                f"{type(self).__name__}: history must be >= 0 keyframes, got {history}"
-            )
-        self.history = history
-        self.history_bev = HistoryBEV(history, type(self).__name__) if history else None
-        self.temporal_fusion = TemporalFusion(grid, dim, history) if history else None
+        self.history_bev, self.temporal_fusion = temporal_parts(
+            grid, dim, history, type(self).__name__
+        )
         # track
         classes = len(DETECTION_CLASSES)
         self.track = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), layers=2)
@@ -168,9 +164,9 @@ class UniADMini(EndToEndModel):
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
         bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
-        if self.history_bev is not None and self.temporal_fusion is not None:
-            prev = self.history_bev(self.backbone, self.bev, batch)
-            bev = self.temporal_fusion(bev, prev, batch["prev2lidar"], batch["prev_valid"])
+        bev = fuse_history(
+            bev, self.history_bev, self.temporal_fusion, self.backbone, self.bev, batch
+        )
         tokens = bev_tokens(bev)
         b, q = img.shape[0], self.num_queries
         out: dict[str, Any] = {}

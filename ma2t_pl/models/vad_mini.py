@@ -28,7 +28,7 @@ from datamodules.spec import (
 )
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
-from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, HistoryBEV, TemporalFusion
+from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, fuse_history, temporal_parts
 from ma2t_pl.models.heatmap import (
     HeatmapQueries,
     PeakBoxHead,
@@ -130,13 +130,9 @@ class VADMini(EndToEndModel):
         self.grid = grid
         self.backbone = ImageBackbone(dim, stride=image_stride)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
-        if history < 0:
-            raise ValueError(
-                f"{type(self).__name__}: history must be >= 0 keyframes, got {history}"
-            )
-        self.history = history
-        self.history_bev = HistoryBEV(history, type(self).__name__) if history else None
-        self.temporal_fusion = TemporalFusion(grid, dim, history) if history else None
+        self.history_bev, self.temporal_fusion = temporal_parts(
+            grid, dim, history, type(self).__name__
+        )
         # det
         classes = len(DETECTION_CLASSES)
         self.det_queries = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), 2)
@@ -159,9 +155,9 @@ class VADMini(EndToEndModel):
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
         bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
-        if self.history_bev is not None and self.temporal_fusion is not None:
-            prev = self.history_bev(self.backbone, self.bev, batch)
-            bev = self.temporal_fusion(bev, prev, batch["prev2lidar"], batch["prev_valid"])
+        bev = fuse_history(
+            bev, self.history_bev, self.temporal_fusion, self.backbone, self.bev, batch
+        )
         tokens = bev_tokens(bev)
         b = img.shape[0]
         out: dict[str, Any] = {}
