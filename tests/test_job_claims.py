@@ -1,4 +1,4 @@
-"""Parallel experiment processes on one output folder run each shared job once."""
+"""Parallel experiment processes on one output folder share the jobs and run each once."""
 
 from __future__ import annotations
 
@@ -22,6 +22,10 @@ class CountingJob:
 
     name: str
     runs: Path
+    inputs: tuple[str, ...] = ()
+
+    def needs(self) -> set[str]:
+        return set(self.inputs)
 
     def done_file(self, ws: Workspace) -> Path:
         return ws.root / self.name / "done.json"
@@ -93,3 +97,37 @@ def test_two_parallel_workers_share_the_jobs_without_running_one_twice(tmp_path,
     for w in workers:
         w.join(timeout=30)
     assert sorted(runs.read_text().split()) == sorted(j.name for j in jobs)
+
+
+def test_a_held_job_is_left_to_its_owner_while_independent_jobs_run(tmp_path, single_process):
+    """The worker runs the jobs nobody holds, and what needs the held job only after it."""
+    ws = _workspace(tmp_path)
+    runs = tmp_path / "runs.txt"
+    held = CountingJob("held", runs)
+    jobs = [
+        held,
+        CountingJob("after_held", runs, inputs=("held",)),
+        CountingJob("free1", runs),
+        CountingJob("free2", runs, inputs=("free1",)),
+    ]
+    runs.touch()
+    owner = subprocess.Popen(["sleep", "30"])
+    try:
+        lock = held.done_file(ws).with_name("running.lock")
+        lock.parent.mkdir(parents=True)
+        lock.write_text(f"{os.uname().nodename} {owner.pid}\n")
+        worker = threading.Thread(target=run_jobs, args=(jobs, ws, lambda _: None))
+        worker.start()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and runs.read_text().split() != ["free1", "free2"]:
+            time.sleep(0.05)
+        assert runs.read_text().split() == ["free1", "free2"]  # did not wait for "held"
+        assert worker.is_alive()  # "after_held" waits for its input
+        held.run(ws)  # the owner finishes
+        lock.unlink()
+        worker.join(timeout=10)
+        assert not worker.is_alive()
+        assert runs.read_text().split() == ["free1", "free2", "held", "after_held"]
+    finally:
+        owner.kill()
+        owner.wait()

@@ -146,6 +146,10 @@ class TrainJob:
     def done_file(self, ws: Workspace) -> Path:
         return ws.runs / self.name / "done.json"
 
+    def needs(self) -> set[str]:
+        """The jobs whose checkpoints this one reads."""
+        return {job_of(self.init_from)} if self.init_from is not None else set()
+
     def config(self, ws: Workspace) -> dict[str, Any]:
         """The complete LightningCLI config of this run."""
         cfg = copy.deepcopy(yaml.safe_load(self.base_config.read_text()))
@@ -246,6 +250,9 @@ class EvalJob:
     def done_file(self, ws: Workspace) -> Path:
         return ws.evals / self.name / "results.json"
 
+    def needs(self) -> set[str]:
+        return {job_of(ref) for ref in self.checkpoints.values()}
+
     def run(self, ws: Workspace) -> dict[str, Any]:
         from ma2t_pl.evaluation.report import write_tables
         from ma2t_pl.evaluation.runner import evaluate, parse_attacks
@@ -292,6 +299,10 @@ class TransferJob:
 
     def done_file(self, ws: Workspace) -> Path:
         return ws.evals / self.name / "results.json"
+
+    def needs(self) -> set[str]:
+        refs = [*self.targets.values(), *(ref for _, ref in self.sources.values())]
+        return {job_of(ref) for ref in refs}
 
     def run(self, ws: Workspace) -> dict[str, Any]:
         from ma2t_pl.evaluation.report import write_tables
@@ -396,31 +407,30 @@ def _pid_alive(pid: int) -> bool:
 
 
 class JobClaim:
-    """``running.lock`` beside a job's result file: one process runs a job, others wait for it.
+    """``running.lock`` beside a job's result file: one process runs a job, the others do not.
 
     Two ``ma2t experiment`` processes on one output folder (e.g. one per core) may share jobs
     (every experiment starts from the vanilla run). The first to reach a job creates the lock
-    (``O_EXCL``) with its host and pid; the other waits for the result file. A lock whose
-    process is gone (same host, pid not alive: a killed run) is taken over, so an interrupted
-    experiment still resumes. A lock of another host cannot be checked: the waiting process
-    says which file to delete if that host's run is dead.
+    (``O_EXCL``) with its host and pid; the others move on to jobs nobody holds and come back
+    for its result. A lock whose process is gone (same host, pid not alive: a killed run) is
+    taken over, so an interrupted experiment still resumes. A lock of another host cannot be
+    checked: the waiting process says which file to delete if that host's run is dead.
     """
 
-    poll_s: float = 10.0  # how often a waiting process looks again
+    poll_s: float = 10.0  # how often a process with nothing else to run looks again
 
     def __init__(self, done_file: Path) -> None:
         self.lock = done_file.with_name("running.lock")
         self.done_file = done_file
         self.held = False
 
-    def acquire(self) -> bool:
-        """True if this process now holds the job; False if it finished meanwhile elsewhere."""
+    def try_acquire(self) -> str:
+        """``"held"`` (this process now runs the job), ``"done"`` or ``"busy"`` (held elsewhere)."""
         self.lock.parent.mkdir(parents=True, exist_ok=True)
         host = os.uname().nodename
-        warned = False
         while True:
             if self.done_file.exists():
-                return False
+                return "done"
             try:
                 fd = os.open(self.lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
             except FileExistsError:
@@ -428,19 +438,15 @@ class JobClaim:
                 if owner is not None and owner[0] == host and not _pid_alive(owner[1]):
                     self.lock.unlink(missing_ok=True)  # its process was killed: take it over
                     continue
-                if not warned:
-                    print(
-                        f"waiting for {self.done_file.parent.name}: run by {owner} "
-                        f"({self.lock}; delete it if that run is dead)",
-                        flush=True,
-                    )
-                    warned = True
-                time.sleep(self.poll_s)
-                continue
+                return "busy"
             with os.fdopen(fd, "w") as f:
                 f.write(f"{host} {os.getpid()}\n")
             self.held = True
-            return True
+            return "held"
+
+    def owner_text(self) -> str:
+        owner = self._owner()
+        return f"{owner[0]} pid {owner[1]}" if owner is not None else "another process"
 
     def _owner(self) -> tuple[str, int] | None:
         try:
@@ -456,31 +462,77 @@ class JobClaim:
 
 
 def run_jobs(jobs: Sequence[Job], ws: Workspace, log: Any = print) -> dict[str, dict[str, Any]]:
-    """Run the jobs not finished yet, in order; returns every job's record by name.
+    """Run the jobs not finished yet; returns every job's record by name, in order.
 
     A job name may appear in several experiments; it runs once. In a single process, each job
-    is claimed right before it runs (:class:`JobClaim`), so parallel experiment processes on
-    one output folder never run a job twice. Under DDP, which jobs to skip is decided before
-    the first one runs, so every rank takes the same decisions.
+    is claimed right before it runs (:class:`JobClaim`): a job another process holds is left to
+    it, and this process runs the first later job whose inputs (``needs()``) are finished, so
+    parallel experiment processes on one output folder share the work and never run a job
+    twice. Under DDP the jobs run strictly in order, the finished ones decided before the
+    first runs, so every rank takes the same decisions.
     """
     unique = unique_jobs(jobs)
+    index = {name: k for k, name in enumerate(unique, start=1)}
+    pending = [name for name, job in unique.items() if not job.done_file(ws).exists()]
+    for name in unique:
+        if name not in pending:
+            log(f"[{index[name]}/{len(unique)}] {_kind(unique[name])} {name}: done, skipped")
     single = _single_process()
-    finished = {name for name, job in unique.items() if job.done_file(ws).exists()}
-    records: dict[str, dict[str, Any]] = {}
-    for k, (name, job) in enumerate(unique.items(), start=1):
-        kind = type(job).__name__.removesuffix("Job").lower()
-        claim = JobClaim(job.done_file(ws)) if single else None
-        if name in finished or (claim is not None and not claim.acquire()):
-            log(f"[{k}/{len(unique)}] {kind} {name}: done, skipped")
-        else:
-            log(f"[{k}/{len(unique)}] {kind} {name}: running")
-            try:
-                job.run(ws)
-            finally:
-                if claim is not None:
-                    claim.release()
+    told: set[str] = set()  # the busy jobs already reported
+    while pending:
+        name, state = (
+            (pending[0], "held") if not single else _next_job(unique, pending, ws, told, log)
+        )
+        if name is None:
+            time.sleep(JobClaim.poll_s)
+            continue
+        job, label = unique[name], f"[{index[name]}/{len(unique)}] {_kind(unique[name])} {name}"
+        pending.remove(name)
+        if state == "done":
+            log(f"{label}: done by another process")
+            continue
+        log(f"{label}: running")
+        claim = JobClaim(job.done_file(ws))
+        claim.held = single  # _next_job took the lock
+        try:
+            job.run(ws)
+        finally:
+            claim.release()
         if not job.done_file(ws).exists() and rank_zero_only.rank == 0:
             raise RuntimeError(f"job {name} finished without writing {job.done_file(ws)}")
-        if rank_zero_only.rank == 0:
-            records[name] = json.loads(job.done_file(ws).read_text())
-    return records
+    if rank_zero_only.rank != 0:
+        return {}
+    return {name: json.loads(job.done_file(ws).read_text()) for name, job in unique.items()}
+
+
+def _next_job(
+    unique: Mapping[str, Job], pending: list[str], ws: Workspace, told: set[str], log: Any
+) -> tuple[str | None, str]:
+    """The first pending job whose inputs are finished and that is not held elsewhere.
+
+    Returns ``(name, "held")`` with its claim taken, ``(name, "done")`` for a job another
+    process finished meanwhile, or ``(None, "busy")`` when every runnable job is held elsewhere.
+    """
+    for name in pending:
+        if any(dep in pending for dep in unique[name].needs() if dep != name):
+            continue  # an input is still to be made, here or by another process
+        claim = JobClaim(unique[name].done_file(ws))
+        state = claim.try_acquire()
+        if state != "busy":
+            return name, state
+        if name not in told:
+            told.add(name)
+            log(
+                f"{name}: run by {claim.owner_text()}; going on with other jobs "
+                f"({claim.lock}: delete it if that run is dead)"
+            )
+    return None, "busy"
+
+
+def _kind(job: Job) -> str:
+    return type(job).__name__.removesuffix("Job").lower()
+
+
+def job_of(ref: str) -> str:
+    """``job@epoch-02`` -> ``job``: the job whose run writes that checkpoint."""
+    return ref.partition("@")[0]
