@@ -480,8 +480,8 @@ def run_jobs(jobs: Sequence[Job], ws: Workspace, log: Any = print) -> dict[str, 
     single = _single_process()
     told: set[str] = set()  # the busy jobs already reported
     while pending:
-        name, state = (
-            (pending[0], "held") if not single else _next_job(unique, pending, ws, told, log)
+        name, state, claim = (
+            (pending[0], "held", None) if not single else _next_job(unique, pending, ws, told, log)
         )
         if name is None:
             time.sleep(JobClaim.poll_s)
@@ -492,12 +492,11 @@ def run_jobs(jobs: Sequence[Job], ws: Workspace, log: Any = print) -> dict[str, 
             log(f"{label}: done by another process")
             continue
         log(f"{label}: running")
-        claim = JobClaim(job.done_file(ws))
-        claim.held = single  # _next_job took the lock
         try:
             job.run(ws)
         finally:
-            claim.release()
+            if claim is not None:  # the lock _next_job took
+                claim.release()
         if not job.done_file(ws).exists() and rank_zero_only.rank == 0:
             raise RuntimeError(f"job {name} finished without writing {job.done_file(ws)}")
     if rank_zero_only.rank != 0:
@@ -507,11 +506,12 @@ def run_jobs(jobs: Sequence[Job], ws: Workspace, log: Any = print) -> dict[str, 
 
 def _next_job(
     unique: Mapping[str, Job], pending: list[str], ws: Workspace, told: set[str], log: Any
-) -> tuple[str | None, str]:
+) -> tuple[str | None, str, JobClaim | None]:
     """The first pending job whose inputs are finished and that is not held elsewhere.
 
-    Returns ``(name, "held")`` with its claim taken, ``(name, "done")`` for a job another
-    process finished meanwhile, or ``(None, "busy")`` when every runnable job is held elsewhere.
+    Returns ``(name, "held", claim)`` with the claim taken, ``(name, "done", claim)`` for a job
+    another process finished meanwhile, or ``(None, "busy", None)`` when every runnable job is
+    held elsewhere.
     """
     for name in pending:
         if any(dep in pending for dep in unique[name].needs() if dep != name):
@@ -519,14 +519,14 @@ def _next_job(
         claim = JobClaim(unique[name].done_file(ws))
         state = claim.try_acquire()
         if state != "busy":
-            return name, state
+            return name, state, claim
         if name not in told:
             told.add(name)
             log(
                 f"{name}: run by {claim.owner_text()}; going on with other jobs "
                 f"({claim.lock}: delete it if that run is dead)"
             )
-    return None, "busy"
+    return None, "busy", None
 
 
 def _kind(job: Job) -> str:
