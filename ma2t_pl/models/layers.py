@@ -24,9 +24,51 @@ def standardise(x: Tensor) -> Tensor:
 
 
 def mlp(dim_in: int, dim_hidden: int, dim_out: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Linear(dim_in, dim_hidden), nn.ReLU(inplace=True), nn.Linear(dim_hidden, dim_out)
-    )
+    # Not an in-place ReLU: a Linear on [B, L, D] returns a view of its 2-D product, and an
+    # in-place op on a view makes autograd copy the whole activation back (CopySlices), three
+    # full copies per layer per backward on the occupancy attention's [B * 5, 1024, 2D] FFN.
+    return nn.Sequential(nn.Linear(dim_in, dim_hidden), nn.ReLU(), nn.Linear(dim_hidden, dim_out))
+
+
+class MultiHeadAttention(nn.Module):
+    """``nn.MultiheadAttention`` (batch first, no masks, no dropout) without its layout copies.
+
+    ``nn.MultiheadAttention`` turns batch-first inputs sequence-first and back, and copies the
+    heads into place around the attention kernel; on CPU those copies were a sixth of a training
+    step (the occupancy attention runs on ``[B * 5, 1024, D]``). Here the projections stay in
+    ``[B, L, H, head_dim]`` order, which is the layout the fused attention kernel reads and
+    writes, so the heads are strided views. Parameter names, shapes, initialisation and the
+    order it draws random numbers in are ``nn.MultiheadAttention``'s, so checkpoints of either
+    load into the other and a seed gives the same initial weights.
+    """
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"attention dim {dim} is not divisible by {heads} heads")
+        self.heads = heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * dim, dim))
+        self.in_proj_bias = nn.Parameter(torch.empty(3 * dim))
+        self.out_proj = nn.Linear(dim, dim)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.in_proj_bias)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(self, query: Tensor, context: Tensor) -> Tensor:
+        """``query [B, L, D]`` attends to ``context [B, S, D]`` (keys = values) -> ``[B, L, D]``."""
+
+        b, length, dim = query.shape
+
+        def heads(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+            # [B, n, D] -> [B, H, n, head_dim] as a strided view; separate q, k and v products
+            # (not one fused k/v product) keep their gradients free of a stacking copy
+            return F.linear(x, weight, bias).unflatten(-1, (self.heads, -1)).transpose(1, 2)
+
+        (w_q, w_k, w_v), (b_q, b_k, b_v) = self.in_proj_weight.chunk(3), self.in_proj_bias.chunk(3)
+        out = F.scaled_dot_product_attention(
+            heads(query, w_q, b_q), heads(context, w_k, b_k), heads(context, w_v, b_v)
+        )  # [B, H, L, head_dim]
+        return self.out_proj(out.transpose(1, 2).reshape(b, length, dim))
 
 
 class CrossAttention(nn.Module):
@@ -35,12 +77,12 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, heads: int = 4) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim)
-        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.attn = MultiHeadAttention(dim, heads)
         self.ffn_norm = nn.LayerNorm(dim)
         self.ffn = mlp(dim, 2 * dim, dim)
 
     def forward(self, x: Tensor, context: Tensor) -> Tensor:
-        x = x + self.attn(self.norm(x), context, context, need_weights=False)[0]
+        x = x + self.attn(self.norm(x), context)
         return x + self.ffn(self.ffn_norm(x))
 
 
@@ -50,11 +92,11 @@ class SelfAttention(nn.Module):
     def __init__(self, dim: int, heads: int = 4) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(dim)
-        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.attn = MultiHeadAttention(dim, heads)
 
     def forward(self, x: Tensor) -> Tensor:
         h = self.norm(x)
-        return x + self.attn(h, h, h, need_weights=False)[0]
+        return x + self.attn(h, h)
 
 
 class QueryDecoder(nn.Module):
