@@ -4,8 +4,11 @@ A step is what ``DrivingModule.training_step`` does plus the backward pass and t
 step: for the adversarial methods the PGD inner loop (``pgd_attack`` under ``attack_mode``), the
 forward on the final noise, the optional clean-loss mix, then ``backward`` and AdamW. The
 settings of each method (points, budgets, steps, clean-loss weight) are read from
-``configs/<method>_<model>.yaml``, so MA2T is K=5 steps on all five points. Each method is timed
-as the median of ``--repeats`` steps after ``--warmup`` steps, starting from the same weights.
+``configs/<method>_<model>.yaml``, so MA2T is K=5 steps on all five points. Every method
+trains its own copy of the same starting weights, and the steps are interleaved: each of
+``--repeats`` rounds (after ``--warmup`` rounds) runs one step of every method in turn, and a
+method's time is its median over the rounds. A slow spell of the machine then hits all methods
+alike instead of the one that happened to be running, so the ratios hold up across runs.
 
 ``--precision bf16-mixed`` runs every step, inner loop included, under
 ``torch.autocast(<device>, dtype=torch.bfloat16)``, and the attack strength (the DWAA-weighted
@@ -121,15 +124,18 @@ def attack_strength(
     return adv - clean
 
 
-def median_step_time(step: Callable[[], None], warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+def interleaved_median_times(
+    steps: dict[str, Callable[[], None]], warmup: int, repeats: int
+) -> dict[str, float]:
+    """Median seconds of each step over ``repeats`` rounds that run every step once, in turn."""
+    times: dict[str, list[float]] = {name: [] for name in steps}
+    for round_index in range(warmup + repeats):
+        for name, step in steps.items():
+            start = time.perf_counter()
+            step()
+            if round_index >= warmup:
+                times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
 
 
 @contextlib.contextmanager
@@ -202,10 +208,13 @@ def main(argv: list[str] | None = None) -> None:
         f"model {args.model} {model_args or ''}, batch {tuple(batch['img'].shape)}, "
         f"precision {args.precision}, "
         f"device {device}, {torch.get_num_threads()} threads, "
-        f"median of {args.repeats} after {args.warmup} warm-up"
+        f"median of {args.repeats} interleaved rounds after {args.warmup} warm-up"
     )
 
-    results: dict[str, float] = {}
+    steps: dict[str, Callable[[], None]] = {}
+    labels: dict[str, str] = {}
+    strengths: dict[str, str] = {}
+    inner_steps: dict[str, int] = {}  # K of the methods timed for their floor
     for method in methods:
         adversary, clean_weight = method_settings(method, args.model)
         model.load_state_dict(initial)
@@ -216,23 +225,33 @@ def main(argv: list[str] | None = None) -> None:
             if bf16:
                 low = attack_strength(model, batch, adversary, bf16=True)
                 strength += f", bf16 {low:+.4f} ({(low - fp32) / abs(fp32) * 100:+.1f}%)"
-        optimizer = torch.optim.AdamW(model.parameters(), lr=5e-4)
+        strengths[method] = strength
+        own = copy.deepcopy(model)  # each method trains its own copy of the same weights
+        optimizer = torch.optim.AdamW(own.parameters(), lr=5e-4)
 
-        def step(a=adversary, c=clean_weight, o=optimizer) -> None:
-            train_step(model, o, batch, a, c, bf16)
+        def step(m=own, a=adversary, c=clean_weight, o=optimizer) -> None:
+            train_step(m, o, batch, a, c, bf16)
 
-        results[method] = median_step_time(step, args.warmup, args.repeats)
-        ratio = results[method] / results["clean"]
-        steps = "" if adversary is None else f" (K={adversary.steps}, {len(adversary.points)} pts)"
+        steps[method] = step
+        labels[method] = (
+            "" if adversary is None else f" (K={adversary.steps}, {len(adversary.points)} pts)"
+        )
         if adversary is not None and adversary.steps > 1:
             one = replace(adversary, steps=1)
-            inner = median_step_time(
-                lambda o=one: inner_step(model, batch, o, bf16), args.warmup, args.repeats
-            )
-            floor = 1 + adversary.steps * inner / results["clean"]
+            inner_steps[method] = adversary.steps
+            steps[f"{method} inner"] = lambda m=own, o=one: inner_step(m, batch, o, bf16)
+
+    results = interleaved_median_times(steps, args.warmup, args.repeats)
+    for method in methods:
+        ratio = results[method] / results["clean"]
+        strength = strengths[method]
+        if method in inner_steps:
+            inner = results[f"{method} inner"]
+            floor = 1 + inner_steps[method] * inner / results["clean"]
             strength += f"   inner step {inner:.3f} s, floor x{floor:.2f}"
         print(
-            f"{method:>6}{steps:<16} {results[method]:8.3f} s  x{ratio:5.2f}{strength}", flush=True
+            f"{method:>6}{labels[method]:<16} {results[method]:8.3f} s  x{ratio:5.2f}{strength}",
+            flush=True,
         )
 
 
