@@ -159,11 +159,93 @@ def peak_detection_loss(
     batch: Mapping[str, Any],
     matches: list[Match],
     grid: BEVGrid,
+    velocity_map: Tensor | None = None,
 ) -> Tensor:
-    """The detection loss of heatmap-seeded queries: matched set loss + the heatmap's focal loss."""
+    """The detection loss of heatmap-seeded queries: matched set loss + the heatmap's focal loss
+    (+ the dense velocity loss of a :class:`DenseVelocityHead`'s map)."""
     boxes, labels = batch["gt_boxes"], batch["gt_labels"]
     sets = detection_set_loss(logits, code, boxes, labels, matches, VELOCITY_BOX_CODE_WEIGHTS)
     target = centre_heatmap_targets(
         boxes, labels, batch["agent_mask"], grid, tuple(heat.shape[-2:]), heat.shape[1]
     )
-    return sets + focal_heatmap_loss(heat, target)
+    loss = sets + focal_heatmap_loss(heat, target)
+    if velocity_map is not None:
+        loss = loss + dense_velocity_loss(velocity_map, boxes, batch["agent_mask"], grid)
+    return loss
+
+
+def centre_cells(xy: Tensor, grid: BEVGrid, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """``(flat cell index, inside)`` of lidar-frame points ``xy [..., 2]`` on a ``size`` raster.
+
+    Points outside the grid get the nearest border cell and ``inside`` False.
+    """
+
+    rows, cols = size
+    cell = xy.new_tensor([(grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows])
+    ij = ((xy - xy.new_tensor([grid.x_min, grid.y_min])) / cell).floor().long()  # (col, row)
+    inside = (ij >= 0).all(-1) & (ij[..., 0] < cols) & (ij[..., 1] < rows)
+    col, row = ij[..., 0].clamp(0, cols - 1), ij[..., 1].clamp(0, rows - 1)
+    return row * cols + col, inside
+
+
+class DenseVelocityHead(nn.Module):
+    """CenterPoint's velocity regression: a BEV map of (vx, vy) in m/s, read at the peaks.
+
+    The matched-query box loss supervises an agent's velocity through one query among ten box
+    terms; this map is supervised at *every* agent's centre cell (:func:`dense_velocity_loss`),
+    straight from the (history-fused) BEV, where an agent's motion shows as the difference
+    between the aligned frames. A query's velocity is the map at its peak cell plus the box
+    head's residual. The last convolution starts at zero, so the model starts as without it.
+    """
+
+    def __init__(self, dim: int, grid: BEVGrid, size: tuple[int, int]) -> None:
+        super().__init__()
+        self.grid = grid
+        self.size = size
+        self.net = nn.Sequential(
+            nn.Conv2d(dim, dim, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(dim, 2, 1)
+        )
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, bev: Tensor) -> Tensor:
+        """``bev [B, D, R, C]`` -> velocity map ``[B, 2, R, C]``."""
+        return self.net(bev)
+
+    def at(self, velocity_map: Tensor, xy: Tensor) -> Tensor:
+        """The map at the cells holding ``xy [B, Q, 2]`` -> ``[B, Q, 2]``."""
+        index, _ = centre_cells(xy, self.grid, self.size)
+        return (
+            velocity_map.flatten(2).gather(2, index.unsqueeze(1).expand(-1, 2, -1)).transpose(1, 2)
+        )
+
+
+def dense_velocity_loss(
+    velocity_map: Tensor, gt_boxes: Tensor, agent_mask: Tensor, grid: BEVGrid
+) -> Tensor:
+    """Mean L1 (m/s, summed over vx and vy) of the map at each real agent's centre cell.
+
+    Agents outside the grid are left out; with none, the loss is zero (and keeps the graph).
+    """
+
+    size = (velocity_map.shape[-2], velocity_map.shape[-1])
+    index, inside = centre_cells(gt_boxes[..., :2], grid, size)
+    pred = velocity_map.flatten(2).gather(2, index.unsqueeze(1).expand(-1, 2, -1)).transpose(1, 2)
+    keep = (agent_mask.bool() & inside).unsqueeze(-1).to(pred.dtype)  # [B, A, 1]
+    error = ((pred - gt_boxes[..., 7:9]).abs() * keep).sum()
+    return error / keep.sum().clamp(min=1.0)
+
+
+def add_dense_velocity(
+    head: DenseVelocityHead | None, bev: Tensor, code: Tensor, peak_xy: Tensor
+) -> tuple[Tensor, Tensor | None]:
+    """``(box code with the map's velocity at each peak added to vx, vy, velocity map)``.
+
+    Without a head (the default models) the code is returned as it is, with no map.
+    """
+
+    if head is None:
+        return code, None
+    velocity_map = head(bev)
+    velocity = code[..., 8:10] + head.at(velocity_map, peak_xy)
+    return torch.cat([code[..., :8], velocity], dim=-1), velocity_map

@@ -27,8 +27,10 @@ from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
 from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, fuse_history, temporal_parts
 from ma2t_pl.models.heatmap import (
+    DenseVelocityHead,
     HeatmapQueries,
     PeakBoxHead,
+    add_dense_velocity,
     peak_detection_loss,
 )
 from ma2t_pl.models.layers import (
@@ -93,6 +95,8 @@ class UniADMini(EndToEndModel):
     needs ``data.history: T``) into this frame's before every head, as UniAD's and VAD's temporal
     BEV does: one frame shows where agents are, several how fast they move. ``image_stride=4``
     gives the image backbone twice the feature resolution (default 8).
+    ``dense_velocity=True`` adds CenterPoint's dense velocity map, supervised at every agent's
+    centre cell and read at each query's peak (:class:`DenseVelocityHead`); off by default.
 
     Every interface tensor is standardised (LayerNorm without affine: zero mean, unit variance per
     token) right before its injection point, so a feature noise budget such as linf 0.1 is the
@@ -122,6 +126,7 @@ class UniADMini(EndToEndModel):
         history: int = 0,
         image_stride: int = 8,
         occ_stride: int = 1,
+        dense_velocity: bool = False,
     ) -> None:
         super().__init__()
         if occ_stride < 1 or bev_size[0] % occ_stride or bev_size[1] % occ_stride:
@@ -142,6 +147,9 @@ class UniADMini(EndToEndModel):
         self.track = HeatmapQueries(dim, classes, num_queries, grid, tuple(bev_size), layers=2)
         self.sdc_query = nn.Parameter(torch.randn(1, 1, dim) * 0.1)
         self.det_head = PeakBoxHead(dim, classes)
+        self.velocity_head = (
+            DenseVelocityHead(dim, grid, tuple(bev_size)) if dense_velocity else None
+        )
         # map
         self.map_seg_head = DenseHead(dim, len(MAP_CLASSES), grid.shape)
         self.map_decoder = QueryDecoder(num_map_queries, dim, layers=1)
@@ -176,6 +184,7 @@ class UniADMini(EndToEndModel):
             bev, tokens, self.sdc_query.expand(b, -1, -1)
         )
         logits, code = self.det_head(track_q[:, :q], peak_xy)
+        code, velocity_map = add_dense_velocity(self.velocity_head, bev, code, peak_xy)
         out.update(det_boxes=decode_boxes(code), det_scores=scores, det_labels=labels)
 
         # map
@@ -220,7 +229,7 @@ class UniADMini(EndToEndModel):
 
         losses: dict[str, Tensor] = {}
         if has_targets(batch, UNIAD_TARGET_KEYS, type(self).__name__):
-            losses = self.losses(batch, out, heat, logits, code, trajs, mode_scores)
+            losses = self.losses(batch, out, heat, logits, code, trajs, mode_scores, velocity_map)
         return ModelOutput(out, losses)
 
     def losses(
@@ -232,6 +241,7 @@ class UniADMini(EndToEndModel):
         code: Tensor,
         trajs: Tensor,
         mode_scores: Tensor,
+        velocity_map: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """One unweighted loss per module; ``trajs``/``mode_scores`` include the ego row.
 
@@ -241,7 +251,7 @@ class UniADMini(EndToEndModel):
         matches = match_detections(
             logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
         )
-        track = peak_detection_loss(heat, logits, code, batch, matches, self.grid)
+        track = peak_detection_loss(heat, logits, code, batch, matches, self.grid, velocity_map)
 
         # motion rows: matched agents, then the ego query against the ego's (shorter) future
         q = self.num_queries

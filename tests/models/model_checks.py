@@ -108,6 +108,9 @@ def check_overfits_one_batch(name: str, steps: int = 30) -> None:
         opt.zero_grad()
         sum(losses.values()).backward()
         opt.step()
+    # The best of the last twelfth of the steps: which queries the heatmap peaks seed, and so
+    # which get matched, changes from step to step, and the motion loss jumps with it.
+    window = max(3, steps // 12)
     for key in model.module_names:
-        first, last = history[0][key], min(h[key] for h in history[-3:])
+        first, last = history[0][key], min(h[key] for h in history[-window:])
         assert last < 0.8 * first, f"{name} {key}: {first:.3f} -> {last:.3f}"

@@ -50,3 +50,44 @@ def test_peaks_are_local_maxima_first_with_their_class() -> None:
     assert index.tolist() == [[0, 8]]
     assert labels.tolist() == [[1, 0]]
     torch.testing.assert_close(scores, torch.sigmoid(torch.tensor([[3.0, 1.0]])))
+
+
+def test_dense_velocity_loss_reads_each_agent_centre_cell() -> None:
+    from ma2t_pl.models.heatmap import dense_velocity_loss
+
+    velocity_map = torch.zeros(1, 2, 4, 4)
+    velocity_map[0, :, 0, 2] = torch.tensor([1.0, 2.0])  # the cell of (0.5, -2.5)
+    boxes = torch.zeros(1, 3, 9)
+    boxes[0, 0, :2] = torch.tensor([0.5, -2.5])
+    boxes[0, 0, 7:9] = torch.tensor([1.5, 2.0])  # |1 - 1.5| + |2 - 2| = 0.5
+    boxes[0, 1, :2] = torch.tensor([-3.0, 3.0])  # column 0, row 3: map 0 there
+    boxes[0, 1, 7:9] = torch.tensor([-1.0, 0.25])  # 1.0 + 0.25
+    boxes[0, 2, :2] = torch.tensor([9.0, 0.0])  # outside the grid: left out
+    boxes[0, 2, 7:9] = torch.tensor([100.0, 100.0])
+    mask = torch.tensor([[True, True, True]])
+    loss = dense_velocity_loss(velocity_map, boxes, mask, GRID)
+    torch.testing.assert_close(loss, torch.tensor((0.5 + 1.25) / 2))
+    # a padding agent counts for nothing
+    loss = dense_velocity_loss(velocity_map, boxes, torch.tensor([[True, False, False]]), GRID)
+    torch.testing.assert_close(loss, torch.tensor(0.5))
+    none = dense_velocity_loss(velocity_map, boxes, torch.zeros(1, 3, dtype=torch.bool), GRID)
+    assert none == 0
+
+
+def test_dense_velocity_is_added_at_the_peak_cell_and_starts_at_zero() -> None:
+    from ma2t_pl.models.heatmap import DenseVelocityHead, add_dense_velocity
+
+    head = DenseVelocityHead(8, GRID, (4, 4))
+    bev = torch.randn(1, 8, 4, 4)
+    code = torch.randn(1, 2, 10)
+    peaks = torch.tensor([[[0.5, -2.5], [-3.0, 3.0]]])
+    same, velocity_map = add_dense_velocity(head, bev, code, peaks)
+    torch.testing.assert_close(same, code)  # zero-initialised: the model starts as without it
+    assert velocity_map.shape == (1, 2, 4, 4)
+
+    with torch.no_grad():
+        head.net[-1].bias.copy_(torch.tensor([0.0, 0.0]))
+    fake = torch.zeros(1, 2, 4, 4)
+    fake[0, :, 0, 2] = torch.tensor([1.0, 2.0])
+    torch.testing.assert_close(head.at(fake, peaks), torch.tensor([[[1.0, 2.0], [0.0, 0.0]]]))
+    assert add_dense_velocity(None, bev, code, peaks) == (code, None)
