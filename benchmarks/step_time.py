@@ -6,9 +6,9 @@ forward on the final noise, the optional clean-loss mix, then ``backward`` and A
 settings of each method (points, budgets, steps, clean-loss weight) are read from
 ``configs/<method>_<model>.yaml``, so MA2T is K=5 steps on all five points. Every method
 trains its own copy of the same starting weights, and the steps are interleaved: each of
-``--repeats`` rounds (after ``--warmup`` rounds) runs one step of every method in turn, and a
-method's time is its median over the rounds. A slow spell of the machine then hits all methods
-alike instead of the one that happened to be running, so the ratios hold up across runs.
+``--repeats`` rounds (after ``--warmup`` rounds) runs every method in turn, one untimed step
+then one timed step, and a method's time is its median over the rounds. A slow spell of the
+machine then hits all methods alike instead of the one that happened to be running.
 
 ``--precision bf16-mixed`` runs every step, inner loop included, under
 ``torch.autocast(<device>, dtype=torch.bfloat16)``, and the attack strength (the DWAA-weighted
@@ -127,10 +127,17 @@ def attack_strength(
 def interleaved_median_times(
     steps: dict[str, Callable[[], None]], warmup: int, repeats: int
 ) -> dict[str, float]:
-    """Median seconds of each step over ``repeats`` rounds that run every step once, in turn."""
+    """Median seconds of each step over ``repeats`` rounds that run every step in turn.
+
+    In a round each step runs twice and only the second run is timed: a step that directly
+    follows another method's (a clean step after five PGD iterations) runs about 9 % slower on
+    this CPU, with caches and the allocator set up for the other one, which is not how training
+    runs; the untimed run puts the machine into the state of a run of that method.
+    """
     times: dict[str, list[float]] = {name: [] for name in steps}
     for round_index in range(warmup + repeats):
         for name, step in steps.items():
+            step()
             start = time.perf_counter()
             step()
             if round_index >= warmup:
