@@ -37,13 +37,7 @@ from tqdm import tqdm
 
 from datamodules import cache, map_raster, nuscenes_reader, targets
 from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, load_image
-from datamodules.spec import (
-    CAMERA_NAMES,
-    DEFAULT_IMAGE_SIZE,
-    DEFAULT_SYNTHETIC_SCENES,
-    MAX_HISTORY,
-    BEVGrid,
-)
+from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, MAX_HISTORY, BEVGrid
 
 _PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
 _STRINGS = ("sample_token", "scene_token")
@@ -303,7 +297,7 @@ class NuScenesDataModule(LightningDataModule):
         split: str = "tail",
         val_scenes: int = 8,
         generate_if_missing: bool = True,
-        synthetic_scenes: int = DEFAULT_SYNTHETIC_SCENES,
+        synthetic_scenes: int = 38,
         seed: int = 0,
         history: int = 0,
     ) -> None:

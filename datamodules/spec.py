@@ -164,11 +164,6 @@ class BEVGrid:
 
 DEFAULT_BEV_GRID = BEVGrid()
 DEFAULT_IMAGE_SIZE = (128, 72)  # (width, height): nuScenes 1600 x 900 scaled by 0.08
-# Scenes of the embedded synthetic dataroot: 60 train + 8 val. With 30 training scenes the
-# planners overfit (UniAD-mini train planning loss 0.50 against 1.01 on val); 60 halve that gap.
-DEFAULT_SYNTHETIC_SCENES = 68
-# The scenes the published experiment tables (docs/results.md, the presets) were made on.
-EXPERIMENT_SYNTHETIC_SCENES = 38
 MAX_AGENTS = 64
 MAX_HISTORY = 4  # previous keyframes a sample may carry (2 s at 2 Hz)
 MAX_MAP_VECTORS = 32

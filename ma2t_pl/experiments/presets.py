@@ -13,8 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from datamodules.spec import EXPERIMENT_SYNTHETIC_SCENES
-
 
 @dataclass(frozen=True)
 class Schedule:
@@ -71,8 +69,6 @@ class Preset:
             "batch_size": self.batch_size,
             "num_workers": self.num_workers,
             "val_scenes": self.val_scenes,
-            # the published tables' data, whatever the datamodule's default becomes
-            "synthetic_scenes": EXPERIMENT_SYNTHETIC_SCENES,
         }
         if self.generated is not None:
             data["image_size"] = list(self.generated.image_size)
