@@ -25,3 +25,14 @@ def test_prints_clean_and_ma2t_with_the_floor(capsys: pytest.CaptureFixture[str]
 def test_a_malformed_model_argument_is_named():
     with pytest.raises(SystemExit):
         step_time.main(["--model-arg", "occ_stride"])
+
+
+def test_attention_layout_benchmark_compares_equal_models(capsys: pytest.CaptureFixture[str]):
+    from benchmarks import attention_layout
+
+    attention_layout.main(["--rounds", "1"])
+    out = capsys.readouterr().out
+    difference = re.search(r"largest loss difference (\S+)", out)
+    assert difference and float(difference.group(1)) < 1e-4, out
+    for name in ("nn.MultiheadAttention", "MultiHeadAttention"):
+        assert re.search(rf"{re.escape(name)}: clean step \d+\.\d+ s, inner iteration", out), out

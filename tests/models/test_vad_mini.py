@@ -68,7 +68,9 @@ def test_deterministic_given_the_seed() -> None:
 
 
 def test_losses_decrease_when_overfitting_one_batch() -> None:
-    check_overfits_one_batch("vad_mini")
+    # 60 steps: on one batch the motion loss swings between 7 and 19 as the matched queries
+    # change, and 30 steps ended at 10.7 (from 12.5) or below 8 depending on float round-off.
+    check_overfits_one_batch("vad_mini", steps=60)
 
 
 def test_an_unknown_command_is_a_clear_error(model: VADMini) -> None:
