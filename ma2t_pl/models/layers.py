@@ -34,8 +34,10 @@ class MultiHeadAttention(nn.Module):
     """``nn.MultiheadAttention`` (batch first, no masks, no dropout) without its layout copies.
 
     ``nn.MultiheadAttention`` turns batch-first inputs sequence-first and back, and copies the
-    heads into place around the attention kernel; on CPU those copies were a sixth of a training
-    step (the occupancy attention runs on ``[B * 5, 1024, D]``). Here the projections stay in
+    heads into place around the attention kernel; on CPU memory copies were 17 % of a PGD
+    iteration, much of them there (the occupancy attention runs on ``[B * 5, 1024, D]``; the
+    change made the iteration 6-8 % faster, ``python -m benchmarks.attention_layout``). Here
+    the projections stay in
     ``[B, L, H, head_dim]`` order, which is the layout the fused attention kernel reads and
     writes, so the heads are strided views. Parameter names, shapes, initialisation and the
     order it draws random numbers in are ``nn.MultiheadAttention``'s, so checkpoints of either
