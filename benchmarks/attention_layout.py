@@ -11,15 +11,20 @@ one untimed then one timed step each, as in ``step_time.py``::
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+from collections.abc import Callable
 from dataclasses import replace
 
 import torch
 from torch import Tensor, nn
 
 import ma2t_pl.models.layers as layers
-from benchmarks.step_time import first_batch, inner_step, method_settings, train_step
+from benchmarks.step_time import (
+    first_batch,
+    inner_step,
+    interleaved_median_times,
+    method_settings,
+    train_step,
+)
 from ma2t_pl.models import UniADMini
 
 
@@ -62,24 +67,16 @@ def main(argv: list[str] | None = None) -> None:
         old, new = (m(batch).losses for m in models.values())
     print(f"largest loss difference {max(abs(float(old[k] - new[k])) for k in old):.2e}")
 
-    times: dict[tuple[str, str], list[float]] = {}
     optimizers = {k: torch.optim.AdamW(m.parameters(), lr=0.0) for k, m in models.items()}
-    for round_index in range(args.rounds + 1):  # the first round warms up
-        for name, model in models.items():
-            steps = {
-                "clean": lambda m=model, o=optimizers[name]: train_step(
-                    m, o, batch, None, 0.0, False
-                ),
-                "inner": lambda m=model: inner_step(m, batch, one_iteration, False),
-            }
-            for kind, step in steps.items():
-                step()
-                start = time.perf_counter()
-                step()
-                if round_index:
-                    times.setdefault((name, kind), []).append(time.perf_counter() - start)
+    steps: dict[str, Callable[[], None]] = {}
+    for name, model in models.items():
+        steps[f"{name} clean"] = lambda m=model, o=optimizers[name]: train_step(
+            m, o, batch, None, 0.0, False
+        )
+        steps[f"{name} inner"] = lambda m=model: inner_step(m, batch, one_iteration, False)
+    times = interleaved_median_times(steps, warmup=1, repeats=args.rounds)
     for name in models:
-        clean, inner = (statistics.median(times[(name, k)]) for k in ("clean", "inner"))
+        clean, inner = times[f"{name} clean"], times[f"{name} inner"]
         print(
             f"{name:>22}: clean step {clean:.3f} s, inner iteration {inner:.3f} s, "
             f"floor x{1 + 5 * inner / clean:.2f}"

@@ -26,6 +26,27 @@ from ma2t_pl.models.matching import Match
 HEATMAP_PRIOR = 0.1
 
 
+def centre_cells(xy: Tensor, grid: BEVGrid, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """``(flat cell index, inside)`` of lidar-frame points ``xy [..., 2]`` on a ``size`` raster.
+
+    Points outside the grid get the nearest border cell and ``inside`` False.
+    """
+
+    rows, cols = size
+    cell = xy.new_tensor([(grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows])
+    ij = ((xy - xy.new_tensor([grid.x_min, grid.y_min])) / cell).floor().long()  # (col, row)
+    inside = (ij >= 0).all(-1) & (ij[..., 0] < cols) & (ij[..., 1] < rows)
+    col, row = ij[..., 0].clamp(0, cols - 1), ij[..., 1].clamp(0, rows - 1)
+    return row * cols + col, inside
+
+
+def read_cells(maps: Tensor, index: Tensor) -> Tensor:
+    """``maps [B, K, R, C]`` at flat cell indices ``index [B, N]`` -> ``[B, N, K]``."""
+    return (
+        maps.flatten(2).gather(2, index.unsqueeze(1).expand(-1, maps.shape[1], -1)).transpose(1, 2)
+    )
+
+
 def centre_heatmap_targets(
     gt_boxes: Tensor,
     gt_labels: Tensor,
@@ -43,11 +64,10 @@ def centre_heatmap_targets(
 
     rows, cols = size
     cell = gt_boxes.new_tensor([(grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows])
-    lo = gt_boxes.new_tensor([grid.x_min, grid.y_min])
-    ij = ((gt_boxes[..., :2] - lo) / cell).floor()  # [B, A, 2] as (col, row)
-    inside = agent_mask & (ij >= 0).all(-1) & (ij[..., 0] < cols) & (ij[..., 1] < rows)
-    centre = lo + (ij + 0.5) * cell
+    index, inside = centre_cells(gt_boxes[..., :2], grid, size)
+    inside = agent_mask & inside
     cells = bev_cell_centres(grid, size).to(gt_boxes)  # [R, C, 2]
+    centre = cells.flatten(0, 1)[index]  # [B, A, 2]: the centre of the agent's cell
     # The Gaussian is separable: one exp per column and per row instead of per cell.
     dx = (cells[0, :, 0] - centre[..., 0:1]) / cell[0]  # [B, A, C]
     dy = (cells[:, 0, 1] - centre[..., 1:2]) / cell[1]  # [B, A, R]
@@ -174,20 +194,6 @@ def peak_detection_loss(
     return loss
 
 
-def centre_cells(xy: Tensor, grid: BEVGrid, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
-    """``(flat cell index, inside)`` of lidar-frame points ``xy [..., 2]`` on a ``size`` raster.
-
-    Points outside the grid get the nearest border cell and ``inside`` False.
-    """
-
-    rows, cols = size
-    cell = xy.new_tensor([(grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows])
-    ij = ((xy - xy.new_tensor([grid.x_min, grid.y_min])) / cell).floor().long()  # (col, row)
-    inside = (ij >= 0).all(-1) & (ij[..., 0] < cols) & (ij[..., 1] < rows)
-    col, row = ij[..., 0].clamp(0, cols - 1), ij[..., 1].clamp(0, rows - 1)
-    return row * cols + col, inside
-
-
 class DenseVelocityHead(nn.Module):
     """CenterPoint's velocity regression: a BEV map of (vx, vy) in m/s, read at the peaks.
 
@@ -214,10 +220,7 @@ class DenseVelocityHead(nn.Module):
 
     def at(self, velocity_map: Tensor, xy: Tensor) -> Tensor:
         """The map at the cells holding ``xy [B, Q, 2]`` -> ``[B, Q, 2]``."""
-        index, _ = centre_cells(xy, self.grid, self.size)
-        return (
-            velocity_map.flatten(2).gather(2, index.unsqueeze(1).expand(-1, 2, -1)).transpose(1, 2)
-        )
+        return read_cells(velocity_map, centre_cells(xy, self.grid, self.size)[0])
 
 
 def dense_velocity_loss(
@@ -230,7 +233,7 @@ def dense_velocity_loss(
 
     size = (velocity_map.shape[-2], velocity_map.shape[-1])
     index, inside = centre_cells(gt_boxes[..., :2], grid, size)
-    pred = velocity_map.flatten(2).gather(2, index.unsqueeze(1).expand(-1, 2, -1)).transpose(1, 2)
+    pred = read_cells(velocity_map, index)
     keep = (agent_mask.bool() & inside).unsqueeze(-1).to(pred.dtype)  # [B, A, 1]
     error = ((pred - gt_boxes[..., 7:9]).abs() * keep).sum()
     return error / keep.sum().clamp(min=1.0)
