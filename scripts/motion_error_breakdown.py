@@ -7,12 +7,16 @@ same class, centre within 2 m), over the val split, it prints the mean and media
 * ``cv_oracle_ade`` / ``cv_oracle_fde``: constant velocity from the true centre at the true
   velocity (the issue's trivial baseline, here on the same agents);
 * ``cv_detected_velocity_ade``: constant velocity from the true centre at the *detected* velocity;
+* ``cv_at_detected_centre_ade``: constant velocity from the *detected* centre at the true velocity
+  (the metric's ``motion_cv_det_min_ade``: what the motion module replaces);
 * ``min_ade_at_true_centre``: the model's forecasts moved by the localisation error, i.e. what
   minADE would be with a perfect detector centre;
 * ``centre_error`` (m), ``velocity_error`` (m/s) of the detections, and the agents' true speed.
 
 A forecast that is worse than the oracle only through ``centre_error`` needs a better detector;
 one whose ``velocity_error`` is of the order of the true speed cannot see motion (one frame).
+Every figure is also printed for the standing agents (true speed below 0.5 m/s), for which the
+oracle is exact, and the moving ones.
 
     python scripts/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
         [--history 2]   # a model trained with history: 2 (and data.history: 2)
@@ -35,6 +39,7 @@ from ma2t_pl.models import UniADMini, VADMini
 from ma2t_pl.models.registry import parse_model_args
 
 MODELS = {"uniad_mini": UniADMini, "vad_mini": VADMini}
+STANDING_SPEED = 0.5  # m/s: agents below it count as standing
 
 
 def breakdown(
@@ -71,6 +76,7 @@ def _matched_errors(out, batch, b: int, score_threshold: float) -> dict[str, tor
     cv_ade, cv_fde = min_displacement_errors(constant_velocity(truth[:, 7:9]), gt, mask)
     cv_det_ade, _ = min_displacement_errors(constant_velocity(found[:, 7:9]), gt, mask)
     offset = (truth[:, :2] - found[:, :2])[:, None, None]
+    at_found, _ = min_displacement_errors(constant_velocity(truth[:, 7:9]) - offset, gt, mask)
     shifted_ade, _ = min_displacement_errors(pred + offset, gt, mask)
     return {
         "min_ade": ade,
@@ -78,6 +84,7 @@ def _matched_errors(out, batch, b: int, score_threshold: float) -> dict[str, tor
         "cv_oracle_ade": cv_ade,
         "cv_oracle_fde": cv_fde,
         "cv_detected_velocity_ade": cv_det_ade,
+        "cv_at_detected_centre_ade": at_found,
         "min_ade_at_true_centre": shifted_ade,
         "centre_error": (truth[:, :2] - found[:, :2]).norm(dim=-1),
         "velocity_error": (truth[:, 7:9] - found[:, 7:9]).norm(dim=-1),
@@ -129,8 +136,20 @@ def main(argv: list[str] | None = None) -> None:
         batches = (batch for i, batch in zip(range(args.batches), batches, strict=False))
     rows = breakdown(model, batches)
     print(f"{args.model} {args.checkpoint} ({args.split}): {len(rows['min_ade'])} matched agents")
+    standing = rows["true_speed"] < STANDING_SPEED
+    groups = {"all": torch.ones_like(standing), "standing": standing, "moving": ~standing}
+    print(
+        f"{'':>26}  " + "  ".join(f"{g} ({int(m.sum())}) mean / median" for g, m in groups.items())
+    )
     for name, values in rows.items():
-        print(f"{name:>26}  mean {values.mean():7.3f}  median {values.median():7.3f}")
+        cells = [_mean_median(values[m]) for m in groups.values()]
+        print(f"{name:>26}  " + "  ".join(f"{c:>30}" for c in cells))
+
+
+def _mean_median(values: torch.Tensor) -> str:
+    if values.numel() == 0:
+        return "-"
+    return f"{values.mean():7.3f} / {values.median():7.3f}"
 
 
 if __name__ == "__main__":

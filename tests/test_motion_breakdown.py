@@ -39,6 +39,10 @@ def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
     # moved by truth - detection = -0.5 m in x: the car's mode 0 (+1 m) is then 0.5 m off
     # everywhere, its mode 1 0.5 m off at 11 steps and 2.5 m at the last: min ADE 0.5
     assert float(rows["min_ade_at_true_centre"][0]) == pytest.approx(0.5)
+    # the detected-centre baseline is the metric's motion_cv_det_min_ade
+    assert float(rows["cv_at_detected_centre_ade"].mean()) == pytest.approx(
+        expected["motion_cv_det_min_ade"]
+    )
 
 
 @pytest.mark.parametrize("split", ["val", "train"])

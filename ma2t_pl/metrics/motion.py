@@ -18,6 +18,12 @@ baseline on the same matched agents and steps: each agent's *true* current centr
 *true* current velocity, ``g_0 + v t`` (``gt_boxes[..., 0:2]`` and ``[..., 7:9]``, ``t = k /
 KEYFRAME_HZ``). It has neither the detector's localisation error nor its velocity error, so a
 forecaster that beats it on the same agents beats an oracle-fed baseline.
+
+``motion_cv_det_min_ade`` / ``motion_cv_det_min_fde`` move the *detected* centre at the true
+velocity instead: the baseline a motion module replaces in an end-to-end stack (same perception,
+oracle speed). The gap between the two baselines is what the localisation error alone costs:
+for a parked car the true-centre baseline is exact, while any forecast from a detection is off
+by the detection's centre error at every step.
 """
 
 from __future__ import annotations
@@ -87,7 +93,8 @@ class MotionMetric(Metric):
         >>> m.update(out, batch)
         >>> {k: float(v) for k, v in m.compute().items()}
         {'motion_min_ade': 3.0, 'motion_min_fde': 3.0, 'motion_miss_rate': 1.0, \
-'motion_cv_min_ade': 0.0, 'motion_cv_min_fde': 0.0, 'motion_matched': 1.0}
+'motion_cv_min_ade': 0.0, 'motion_cv_min_fde': 0.0, 'motion_cv_det_min_ade': 0.0, \
+'motion_cv_det_min_fde': 0.0, 'motion_matched': 1.0}
     """
 
     higher_is_better = False
@@ -107,7 +114,8 @@ class MotionMetric(Metric):
         self.score_threshold = score_threshold
         self.match_distance = match_distance
         self.miss_threshold = miss_threshold
-        for name in ("ade_sum", "fde_sum", "miss_sum", "cv_ade_sum", "cv_fde_sum", "count"):
+        sums = ("ade", "fde", "miss", "cv_ade", "cv_fde", "cv_det_ade", "cv_det_fde")
+        for name in (*(f"{s}_sum" for s in sums), "count"):
             self.add_state(name, default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, outputs: dict[str, Any], batch: dict[str, Any]) -> None:
@@ -128,13 +136,14 @@ class MotionMetric(Metric):
                 f"outputs['motion_trajs'] has {trajs.shape[3]} future steps but "
                 f"batch['agent_fut_traj'] has {gt_traj.shape[2]}"
             )
-        preds, gts = [], []
+        preds, found, gts = [], [], []
         for b in range(boxes.shape[0]):
             det, agent = matched_agents(
                 boxes[b], scores[b], labels[b], gt_boxes[b], gt_labels[b], agent_mask[b],
                 self.score_threshold, self.match_distance,
             )  # fmt: skip
             preds.append(trajs[b, det])
+            found.append(boxes[b, det, 0:2])
             gts.append(agent + b * agent_mask.shape[1])
         gt_index = torch.cat(gts)
         pred = torch.cat(preds).float()
@@ -146,10 +155,16 @@ class MotionMetric(Metric):
         ade, fde = min_displacement_errors(pred[judged], gt[judged], mask[judged])
         now = gt_boxes.flatten(0, 1)[gt_index][judged].float()
         t = torch.arange(1, gt.shape[1] + 1, device=now.device, dtype=now.dtype) / KEYFRAME_HZ
-        cv = now[:, None, None, 0:2] + now[:, None, None, 7:9] * t[:, None]  # [M, 1, T, 2]
-        cv_ade, cv_fde = min_displacement_errors(cv, gt[judged], mask[judged])
+        shift = now[:, None, None, 7:9] * t[:, None]  # [M, 1, T, 2]
+        cv_ade, cv_fde = min_displacement_errors(
+            now[:, None, None, 0:2] + shift, gt[judged], mask[judged]
+        )
+        start = torch.cat(found).float()[judged][:, None, None]
+        cv_det_ade, cv_det_fde = min_displacement_errors(start + shift, gt[judged], mask[judged])
         self.cv_ade_sum += cv_ade.sum().to(self.cv_ade_sum.dtype)
         self.cv_fde_sum += cv_fde.sum().to(self.cv_fde_sum.dtype)
+        self.cv_det_ade_sum += cv_det_ade.sum().to(self.cv_det_ade_sum.dtype)
+        self.cv_det_fde_sum += cv_det_fde.sum().to(self.cv_det_fde_sum.dtype)
         self.ade_sum += ade.sum().to(self.ade_sum.dtype)
         self.fde_sum += fde.sum().to(self.fde_sum.dtype)
         self.miss_sum += (fde > self.miss_threshold).sum().to(self.miss_sum.dtype)
@@ -162,5 +177,7 @@ class MotionMetric(Metric):
             "motion_miss_rate": (self.miss_sum / self.count).float(),
             "motion_cv_min_ade": (self.cv_ade_sum / self.count).float(),
             "motion_cv_min_fde": (self.cv_fde_sum / self.count).float(),
+            "motion_cv_det_min_ade": (self.cv_det_ade_sum / self.count).float(),
+            "motion_cv_det_min_fde": (self.cv_det_fde_sum / self.count).float(),
             "motion_matched": self.count.float(),
         }

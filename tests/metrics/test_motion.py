@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -48,6 +50,11 @@ def test_matched_agents_only_with_masked_steps():
     # FDE 6); the standing pedestrian (velocity 0) is exact
     assert res["motion_cv_min_ade"] == pytest.approx((3.25 + 0.0) / 2)
     assert res["motion_cv_min_fde"] == pytest.approx((6.0 + 0.0) / 2)
+    # from the detected centres instead: det 0 starts 0.5 m right of the car, so step k (t = k/2
+    # s, 1 m/s against the true 2 m/s) is sqrt(0.5^2 + (k/2)^2) off; det 1 stays 0.3 m off
+    car = [math.hypot(0.5, k / 2) for k in range(1, 13)]
+    assert res["motion_cv_det_min_ade"] == pytest.approx((sum(car) / 12 + 0.3) / 2)
+    assert res["motion_cv_det_min_fde"] == pytest.approx((car[-1] + 0.3) / 2)
 
 
 def test_score_threshold_is_configurable():
