@@ -1,13 +1,16 @@
 """Trivial baselines a trained model must beat, computed from the targets alone.
 
 They answer "does the model use its cameras?": a planner that sees only the ego status and the
-command (the AD-MLP lesson), the per-command mean trajectory, constant-velocity extrapolation of
+command (the AD-MLP lesson; its training length picked on held-out training scenes and its
+figures the mean of three seeds, so the bar is a fitted planner, not an overfitted one), the
+per-command mean trajectory, constant-velocity extrapolation of
 the *true* current velocity for motion, and all-background maps and occupancy (IoU 0).
 ``ma2t baselines`` prints them for the validation split of a datamodule config.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -18,6 +21,8 @@ from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, PLAN_STEPS
 from ma2t_pl.metrics.planning import horizon_index, plan_l2_errors
 
 PLAN_KEYS = ("ego_status", "command", "ego_fut_traj", "ego_fut_mask")
+BLIND_SEEDS = (0, 1, 2)
+HOLDOUT_EVERY = 5  # every fifth training scene picks the blind planner's training length
 MOTION_KEYS = ("gt_boxes", "agent_mask", "agent_fut_traj", "agent_fut_mask")
 
 
@@ -75,9 +80,17 @@ class BlindPlanner(nn.Module):
 
 
 def fit_blind_planner(
-    train: Mapping[str, Tensor], steps: int = 3000, seed: int = 0
-) -> BlindPlanner:
-    """Full-batch Adam on the masked L2 of the training split (inputs standardised)."""
+    train: Mapping[str, Tensor],
+    steps: int = 3000,
+    seed: int = 0,
+    holdout: Mapping[str, Tensor] | None = None,
+    eval_every: int = 100,
+) -> tuple[BlindPlanner, list[tuple[int, float]]]:
+    """Full-batch Adam on the masked L2 of ``train`` (inputs standardised).
+
+    With ``holdout``, also returns its mean waypoint L2 every ``eval_every`` steps
+    (``(step, error)``; empty without one), the curve :func:`select_blind_steps` picks from.
+    """
 
     generator = torch.Generator().manual_seed(seed)
     status = train["ego_status"].float()
@@ -86,17 +99,80 @@ def fit_blind_planner(
     for p in model.parameters():
         with torch.no_grad():
             p.copy_(torch.randn(p.shape, generator=generator) * 0.05)
+    model.status_mean, model.status_std = mean, std
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     x = (status - mean) / std
     mask = train["ego_fut_mask"].unsqueeze(-1)
-    for _ in range(steps):
+    curve: list[tuple[int, float]] = []
+    for step in range(1, steps + 1):
         pred = model(x, train["command"])
         loss = (((pred - train["ego_fut_traj"]) ** 2) * mask).sum() / mask.sum().clamp_min(1)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    model.status_mean, model.status_std = mean, std
-    return model
+        if holdout is not None and step % eval_every == 0:
+            curve.append((step, mean_waypoint_l2(model, holdout)))
+    return model, curve
+
+
+def mean_waypoint_l2(model: BlindPlanner, data: Mapping[str, Tensor]) -> float:
+    """Mean L2 over the valid waypoints of ``data`` (every horizon, not only 1/2/3 s)."""
+    with torch.no_grad():
+        x = (data["ego_status"].float() - model.status_mean) / model.status_std
+        err = plan_l2_errors(model(x, data["command"]), data["ego_fut_traj"])
+    mask = data["ego_fut_mask"] > 0
+    return float(err[mask].mean()) if mask.any() else float("nan")
+
+
+def holdout_split(
+    train: Mapping[str, Tensor], every: int = HOLDOUT_EVERY
+) -> tuple[dict[str, Tensor], dict[str, Tensor]] | None:
+    """``(fit, holdout)``: every ``every``-th training scene (by ``scene_index``) held out whole,
+    since neighbouring samples of one scene are near copies; None with fewer than two scenes."""
+    scenes = train["scene_index"]
+    unique = scenes.unique(sorted=True)
+    if len(unique) < 2:
+        return None
+    held = torch.isin(scenes, unique[::every])
+    return {k: v[~held] for k, v in train.items()}, {k: v[held] for k, v in train.items()}
+
+
+def select_blind_steps(
+    train: Mapping[str, Tensor], seed: int, max_steps: int = 3000, eval_every: int = 100
+) -> int:
+    """The number of Adam steps with the lowest held-out error (``max_steps`` with one scene).
+
+    Full-batch training overfits: on the default data the planner reaches 1.2 m on its training
+    samples and 1.96-2.11 m on val after 3000 steps, depending on the seed.
+    """
+    split = holdout_split(train)
+    if split is None:
+        return max_steps
+    fit, holdout = split
+    _, curve = fit_blind_planner(fit, max_steps, seed, holdout=holdout, eval_every=eval_every)
+    finite = [(err, step) for step, err in curve if math.isfinite(err)]
+    return min(finite)[1] if finite else max_steps
+
+
+def blind_planner_report(
+    train: Mapping[str, Tensor], val: Mapping[str, Tensor], seeds: tuple[int, ...] = BLIND_SEEDS
+) -> dict[str, float]:
+    """The blind planner's val L2 at 1/2/3 s, the mean over ``seeds``; per seed, its avg and the
+    step count chosen on held-out training scenes (then trained on the whole training split)."""
+    runs = []
+    report: dict[str, float] = {}
+    for seed in seeds:
+        steps = select_blind_steps(train, seed)
+        model, _ = fit_blind_planner(train, steps, seed)
+        with torch.no_grad():
+            x = (val["ego_status"].float() - model.status_mean) / model.status_std
+            pred = model(x, val["command"])
+        runs.append(plan_l2_at_steps(pred, val["ego_fut_traj"], val["ego_fut_mask"]))
+        report[f"blind_seed{seed}_steps"] = float(steps)
+        report[f"blind_seed{seed}_plan_l2_avg"] = runs[-1]["plan_l2_avg"]
+    for key in runs[0]:
+        report[f"blind_{key}"] = sum(r[key] for r in runs) / len(runs)
+    return report
 
 
 def constant_velocity_motion(val: Mapping[str, Tensor]) -> dict[str, float]:
@@ -120,17 +196,13 @@ def baseline_report(
 ) -> dict[str, float]:
     """Every trivial baseline on the validation split, as one flat dict of floats."""
 
-    train = gather(train_batches, PLAN_KEYS)
+    train = gather(train_batches, PLAN_KEYS + ("scene_index",))
     val = gather(val_batches, PLAN_KEYS + MOTION_KEYS)
     report: dict[str, float] = {}
     means = command_mean_planner(train)
     cm = plan_l2_at_steps(means[val["command"]], val["ego_fut_traj"], val["ego_fut_mask"])
     report.update({f"command_mean_{k}": v for k, v in cm.items()})
-    blind = fit_blind_planner(train)
-    with torch.no_grad():
-        x = (val["ego_status"].float() - blind.status_mean) / blind.status_std
-        bp = plan_l2_at_steps(blind(x, val["command"]), val["ego_fut_traj"], val["ego_fut_mask"])
-    report.update({f"blind_{k}": v for k, v in bp.items()})
+    report.update(blind_planner_report(train, val))
     report.update(constant_velocity_motion(val))
     report["map_iou_all_background"] = 0.0
     report["occ_iou_all_background"] = 0.0

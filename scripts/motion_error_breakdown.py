@@ -11,7 +11,8 @@ same class, centre within 2 m), over the val split, it prints the mean and media
   (the metric's ``motion_cv_det_min_ade``: what the motion module replaces);
 * ``min_ade_at_true_centre``: the model's forecasts moved by the localisation error, i.e. what
   minADE would be with a perfect detector centre;
-* ``centre_error`` (m), ``velocity_error`` (m/s) of the detections, and the agents' true speed.
+* ``centre_error`` (m), ``velocity_error`` (m/s) of the detections, and the agents' true speed;
+  the centre error is also split along the ray from the ego (depth) and across it.
 
 A forecast that is worse than the oracle only through ``centre_error`` needs a better detector;
 one whose ``velocity_error`` is of the order of the true speed cannot see motion (one frame).
@@ -78,6 +79,8 @@ def _matched_errors(out, batch, b: int, score_threshold: float) -> dict[str, tor
     offset = (truth[:, :2] - found[:, :2])[:, None, None]
     at_found, _ = min_displacement_errors(constant_velocity(truth[:, 7:9]) - offset, gt, mask)
     shifted_ade, _ = min_displacement_errors(pred + offset, gt, mask)
+    error = found[:, :2] - truth[:, :2]
+    ray = truth[:, :2] / truth[:, :2].norm(dim=-1, keepdim=True).clamp(min=1e-6)  # from the ego
     return {
         "min_ade": ade,
         "min_fde": fde,
@@ -87,6 +90,8 @@ def _matched_errors(out, batch, b: int, score_threshold: float) -> dict[str, tor
         "cv_at_detected_centre_ade": at_found,
         "min_ade_at_true_centre": shifted_ade,
         "centre_error": (truth[:, :2] - found[:, :2]).norm(dim=-1),
+        "centre_error_along_ray": (error * ray).sum(-1).abs(),
+        "centre_error_across_ray": (error[:, 0] * ray[:, 1] - error[:, 1] * ray[:, 0]).abs(),
         "velocity_error": (truth[:, 7:9] - found[:, 7:9]).norm(dim=-1),
         "true_speed": truth[:, 7:9].norm(dim=-1),
     }

@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from ma2t_pl.baselines import (
+    blind_planner_report,
     command_mean_planner,
     constant_velocity_motion,
+    fit_blind_planner,
+    holdout_split,
     plan_l2_at_steps,
+    select_blind_steps,
 )
 from ma2t_pl.cli import main
 
@@ -54,6 +59,51 @@ def test_constant_velocity_extrapolates_the_true_velocity():
     out = constant_velocity_motion(val)
     assert math.isclose(out["motion_cv_ade"], 0.5, rel_tol=1e-6)
     assert math.isclose(out["motion_cv_fde"], 0.5, rel_tol=1e-6)
+
+
+def _planning_data(scenes: int, per_scene: int = 8, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Ego status -> a future that depends on it (speed along x) plus noise to overfit on."""
+    g = torch.Generator().manual_seed(seed)
+    n = scenes * per_scene
+    status = torch.rand(n, 4, generator=g) * 5
+    t = torch.arange(1, 7) / 2
+    traj = torch.zeros(n, 6, 2)
+    traj[..., 0] = status[:, :1] * t + torch.randn(n, 6, generator=g)
+    return {
+        "ego_status": status,
+        "command": torch.randint(0, 3, (n,), generator=g),
+        "ego_fut_traj": traj,
+        "ego_fut_mask": torch.ones(n, 6),
+        "scene_index": torch.arange(scenes).repeat_interleave(per_scene),
+    }
+
+
+def test_holdout_split_keeps_every_scene_whole():
+    train = _planning_data(10)
+    fit, held = holdout_split(train)
+    assert set(held["scene_index"].tolist()) == {0, 5}  # every fifth scene
+    assert not set(fit["scene_index"].tolist()) & {0, 5}
+    assert len(fit["scene_index"]) + len(held["scene_index"]) == 80
+    assert holdout_split(_planning_data(1)) is None
+
+
+def test_blind_steps_are_the_minimum_of_the_held_out_curve():
+    train = _planning_data(10)
+    steps = select_blind_steps(train, seed=0, max_steps=600, eval_every=50)
+    fit, held = holdout_split(train)
+    _, curve = fit_blind_planner(fit, 600, 0, holdout=held, eval_every=50)
+    assert [s for s, _ in curve] == list(range(50, 601, 50))
+    assert steps == min(curve, key=lambda c: c[1])[0]
+    # one training scene: nothing to hold out, the full length
+    assert select_blind_steps(_planning_data(1), seed=0, max_steps=600) == 600
+
+
+def test_blind_report_is_the_mean_over_seeds():
+    train, val = _planning_data(5), _planning_data(2, seed=1)
+    report = blind_planner_report(train, val, seeds=(0, 1))
+    per_seed = [report["blind_seed0_plan_l2_avg"], report["blind_seed1_plan_l2_avg"]]
+    assert report["blind_plan_l2_avg"] == pytest.approx(sum(per_seed) / 2)
+    assert all(report[f"blind_seed{s}_steps"] % 100 == 0 for s in (0, 1))
 
 
 def test_baselines_command_reports_every_baseline(small_dataroot, tmp_path):

@@ -45,6 +45,16 @@ def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
     )
 
 
+def test_centre_error_splits_along_and_across_the_ray_from_the_ego():
+    out, batch = _scene()
+    batch["img"] = torch.zeros(1, 6, 3, 4, 4)
+    out["det_boxes"][0, 1, 0:2] = torch.tensor([10.4, 0.3])  # pedestrian at (10, 0): 0.4 deeper
+    rows = load_script().breakdown(lambda b: SimpleNamespace(outputs=out), [batch])
+    assert float(rows["centre_error"][1]) == pytest.approx(0.5)
+    assert float(rows["centre_error_along_ray"][1]) == pytest.approx(0.4)
+    assert float(rows["centre_error_across_ray"][1]) == pytest.approx(0.3)
+
+
 @pytest.mark.parametrize("split", ["val", "train"])
 def test_the_script_runs_on_a_checkpoint_and_a_split(
     split: str, small_dataroot, tmp_path, monkeypatch, capsys
