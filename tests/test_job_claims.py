@@ -99,6 +99,26 @@ def test_two_parallel_workers_share_the_jobs_without_running_one_twice(tmp_path,
     assert sorted(runs.read_text().split()) == sorted(j.name for j in jobs)
 
 
+def test_a_job_finished_between_the_look_and_the_lock_is_not_run_again(tmp_path):
+    """The owner writes its result and releases the lock right after this process looked for
+    the result and before it created the lock: the claim must see the result, not the job."""
+
+    class FinishesAfterFirstLook:
+        def __init__(self, path: Path) -> None:
+            self.path, self.looks = path, 0
+
+        def exists(self) -> bool:
+            self.looks += 1
+            return self.looks > 1
+
+        def with_name(self, name: str) -> Path:
+            return self.path.with_name(name)
+
+    claim = JobClaim(FinishesAfterFirstLook(tmp_path / "job" / "done.json"))  # type: ignore[arg-type]
+    assert claim.try_acquire() == "done"
+    assert not claim.held and not claim.lock.exists()
+
+
 def test_a_held_job_is_left_to_its_owner_while_independent_jobs_run(tmp_path, single_process):
     """The worker runs the jobs nobody holds, and what needs the held job only after it."""
     ws = _workspace(tmp_path)

@@ -441,6 +441,11 @@ class JobClaim:
                 return "busy"
             with os.fdopen(fd, "w") as f:
                 f.write(f"{host} {os.getpid()}\n")
+            if self.done_file.exists():
+                # the owner finished between our look and our lock (it writes the result, then
+                # releases): without this second look the job would run twice
+                self.lock.unlink(missing_ok=True)
+                return "done"
             self.held = True
             return "held"
 
