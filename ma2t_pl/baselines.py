@@ -78,6 +78,12 @@ class BlindPlanner(nn.Module):
         onehot = nn.functional.one_hot(command, len(COMMAND_NAMES)).to(status.dtype)
         return self.net(torch.cat([status, onehot], dim=-1)).view(-1, PLAN_STEPS, 2)
 
+    def plan(self, data: Mapping[str, Tensor]) -> Tensor:
+        """Waypoints for raw ``ego_status`` / ``command``, standardised as in training."""
+        with torch.no_grad():
+            x = (data["ego_status"].float() - self.status_mean) / self.status_std
+            return self(x, data["command"])
+
 
 def fit_blind_planner(
     train: Mapping[str, Tensor],
@@ -117,9 +123,7 @@ def fit_blind_planner(
 
 def mean_waypoint_l2(model: BlindPlanner, data: Mapping[str, Tensor]) -> float:
     """Mean L2 over the valid waypoints of ``data`` (every horizon, not only 1/2/3 s)."""
-    with torch.no_grad():
-        x = (data["ego_status"].float() - model.status_mean) / model.status_std
-        err = plan_l2_errors(model(x, data["command"]), data["ego_fut_traj"])
+    err = plan_l2_errors(model.plan(data), data["ego_fut_traj"])
     mask = data["ego_fut_mask"] > 0
     return float(err[mask].mean()) if mask.any() else float("nan")
 
@@ -164,10 +168,7 @@ def blind_planner_report(
     for seed in seeds:
         steps = select_blind_steps(train, seed)
         model, _ = fit_blind_planner(train, steps, seed)
-        with torch.no_grad():
-            x = (val["ego_status"].float() - model.status_mean) / model.status_std
-            pred = model(x, val["command"])
-        runs.append(plan_l2_at_steps(pred, val["ego_fut_traj"], val["ego_fut_mask"]))
+        runs.append(plan_l2_at_steps(model.plan(val), val["ego_fut_traj"], val["ego_fut_mask"]))
         report[f"blind_seed{seed}_steps"] = float(steps)
         report[f"blind_seed{seed}_plan_l2_avg"] = runs[-1]["plan_l2_avg"]
     for key in runs[0]:
