@@ -27,12 +27,17 @@ from datamodules.spec import BEVGrid
 DEFAULT_HEIGHTS: tuple[float, ...] = (-1.0, 0.5, 2.0)
 
 
+def bev_cell_size(grid: BEVGrid, size: tuple[int, int]) -> tuple[float, float]:
+    """``(dx, dy)`` in metres of one cell of a ``size = (rows, cols)`` raster over ``grid``."""
+    rows, cols = size
+    return (grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows
+
+
 def bev_cell_centres(grid: BEVGrid, size: tuple[int, int]) -> Tensor:
     """``[rows, cols, 2]`` (x, y) centres of a ``size`` raster over ``grid`` (spec's indexing)."""
 
     rows, cols = size
-    dx = (grid.x_max - grid.x_min) / cols
-    dy = (grid.y_max - grid.y_min) / rows
+    dx, dy = bev_cell_size(grid, size)
     xs = grid.x_min + (torch.arange(cols, dtype=torch.float32) + 0.5) * dx
     ys = grid.y_min + (torch.arange(rows, dtype=torch.float32) + 0.5) * dy
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from datamodules.spec import BEVGrid
-from ma2t_pl.models.bev import bev_cell_centres
+from ma2t_pl.models.bev import bev_cell_centres, bev_cell_size
 from ma2t_pl.models.layers import CrossAttention, SelfAttention, grid_to_unit, mlp
 from ma2t_pl.models.losses import VELOCITY_BOX_CODE_WEIGHTS, detection_set_loss
 from ma2t_pl.models.matching import Match
@@ -33,7 +33,7 @@ def centre_cells(xy: Tensor, grid: BEVGrid, size: tuple[int, int]) -> tuple[Tens
     """
 
     rows, cols = size
-    cell = xy.new_tensor([(grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows])
+    cell = xy.new_tensor(bev_cell_size(grid, size))
     ij = ((xy - xy.new_tensor([grid.x_min, grid.y_min])) / cell).floor().long()  # (col, row)
     inside = (ij >= 0).all(-1) & (ij[..., 0] < cols) & (ij[..., 1] < rows)
     col, row = ij[..., 0].clamp(0, cols - 1), ij[..., 1].clamp(0, rows - 1)
@@ -63,7 +63,7 @@ def centre_heatmap_targets(
     """
 
     rows, cols = size
-    cell = gt_boxes.new_tensor([(grid.x_max - grid.x_min) / cols, (grid.y_max - grid.y_min) / rows])
+    cell = gt_boxes.new_tensor(bev_cell_size(grid, size))
     index, inside = centre_cells(gt_boxes[..., :2], grid, size)
     inside = agent_mask & inside
     cells = bev_cell_centres(grid, size).to(gt_boxes)  # [R, C, 2]
