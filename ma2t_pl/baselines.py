@@ -1,8 +1,9 @@
 """Trivial baselines a trained model must beat, computed from the targets alone.
 
 They answer "does the model use its cameras?": a planner that sees only the ego status and the
-command (the AD-MLP lesson; its training length picked on held-out training scenes and its
-figures the mean of three seeds, so the bar is a fitted planner, not an overfitted one), the
+command (the AD-MLP lesson; trained on the models' own imitation loss, its training length
+picked on held-out training scenes and its figures the mean of three seeds, so the bar is a
+fitted planner, not an overfitted or handicapped one), the
 per-command mean trajectory, constant-velocity extrapolation of
 the *true* current velocity for motion, and all-background maps and occupancy (IoU 0).
 ``ma2t baselines`` prints them for the validation split of a datamodule config.
@@ -19,6 +20,7 @@ from torch import Tensor, nn
 
 from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, PLAN_STEPS
 from ma2t_pl.metrics.planning import horizon_index, plan_l2_errors
+from ma2t_pl.models.losses import masked_l2_loss
 
 PLAN_KEYS = ("ego_status", "command", "ego_fut_traj", "ego_fut_mask")
 BLIND_SEEDS = (0, 1, 2)
@@ -92,8 +94,12 @@ def fit_blind_planner(
     holdout: Mapping[str, Tensor] | None = None,
     eval_every: int = 100,
 ) -> tuple[BlindPlanner, list[tuple[int, float]]]:
-    """Full-batch Adam on the masked L2 of ``train`` (inputs standardised).
+    """Full-batch Adam on the mean waypoint displacement of ``train`` (inputs standardised).
 
+    The loss is the models' planning imitation term (:func:`masked_l2_loss`, the metric itself),
+    not the squared error: on the default data a squared-error fit reaches 1.885 m on val
+    against 1.679 m with this loss, since the rare stop-and-go samples (the worst fifth holds
+    half the 3 s error) pull a mean-squared fit far more than a mean-distance one.
     With ``holdout``, also returns its mean waypoint L2 every ``eval_every`` steps
     (``(step, error)``; empty without one), the curve :func:`select_blind_steps` picks from.
     """
@@ -108,11 +114,10 @@ def fit_blind_planner(
     model.status_mean, model.status_std = mean, std
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     x = (status - mean) / std
-    mask = train["ego_fut_mask"].unsqueeze(-1)
     curve: list[tuple[int, float]] = []
     for step in range(1, steps + 1):
         pred = model(x, train["command"])
-        loss = (((pred - train["ego_fut_traj"]) ** 2) * mask).sum() / mask.sum().clamp_min(1)
+        loss = masked_l2_loss(pred, train["ego_fut_traj"], train["ego_fut_mask"])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -146,8 +151,8 @@ def select_blind_steps(
 ) -> int:
     """The number of Adam steps with the lowest held-out error (``max_steps`` with one scene).
 
-    Full-batch training overfits: on the default data the planner reaches 1.2 m on its training
-    samples and 1.96-2.11 m on val after 3000 steps, depending on the seed.
+    Full-batch training overfits: on the default data a squared-error fit for 3000 steps reached
+    1.2 m on its training samples and 1.96-2.11 m on val, depending on the seed.
     """
     split = holdout_split(train)
     if split is None:

@@ -98,6 +98,22 @@ def test_blind_steps_are_the_minimum_of_the_held_out_curve():
     assert select_blind_steps(_planning_data(1), seed=0, max_steps=600) == 600
 
 
+def test_blind_planner_fits_the_mean_displacement_not_the_squared_error():
+    # one input, nine futures at the origin and one 100 m off: the mean displacement is least
+    # at the origin (the geometric median), a squared-error fit would sit at 10 m
+    n = 10
+    traj = torch.zeros(n, 6, 2)
+    traj[0, :, 0] = 100.0
+    data = {
+        "ego_status": torch.ones(n, 4),
+        "command": torch.full((n,), 2),
+        "ego_fut_traj": traj,
+        "ego_fut_mask": torch.ones(n, 6),
+    }
+    model, _ = fit_blind_planner(data, steps=1500, seed=0)
+    assert model.plan(data).abs().max() < 1.0
+
+
 def test_blind_report_is_the_mean_over_seeds():
     train, val = _planning_data(5), _planning_data(2, seed=1)
     report = blind_planner_report(train, val, seeds=(0, 1))
