@@ -1,0 +1,106 @@
+"""How much a planner can gain over the blind one on this data when it *knows* what is ahead.
+
+The blind planner of ``ma2t baselines`` (ego status + command) is refitted here with privileged
+inputs taken from the targets, never from a model, by the same protocol (training length picked
+on held-out training scenes, mean of three seeds):
+
+* ``blind``: ego status + command (the baseline itself);
+* ``lead``: plus the nearest true agent in a straight corridor ahead of the ego (centre within
+  ``LANE_HALF_WIDTH`` of the ego's heading line and ``REACH`` metres ahead): its gap and its
+  speed along the ego's heading, and whether there is one;
+* ``lead_future``: plus that agent's true positions over the next 3 s (a cheat: no planner can
+  know them; it bounds what predicting the lead perfectly would be worth).
+
+A camera model sees less than ``lead`` and no more than the world shows; if even
+``lead_future`` stays far from 20 % below ``blind``, the planning target asks for more than a
+single frame of this synthetic world holds::
+
+    python scripts/planning_headroom.py [--dataroot DIR --version v1.0-mini] [--val-scenes 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor
+
+from datamodules.datamodule import NuScenesDataModule
+from datamodules.spec import PLAN_STEPS
+from ma2t_pl.baselines import BLIND_SEEDS, PLAN_KEYS, blind_planner_report, gather
+
+LANE_HALF_WIDTH = 1.8  # metres either side of the ego's heading line (lidar x)
+REACH = 60.0  # metres ahead (lidar y)
+LEAD_KEYS = ("gt_boxes", "agent_mask", "agent_fut_traj", "agent_fut_mask")
+
+
+def nearest_lead(boxes: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Index of the nearest agent ahead in the corridor, ``[N]``, and whether one exists."""
+    x, y = boxes[..., 0], boxes[..., 1]
+    inside = mask.bool() & (x.abs() < LANE_HALF_WIDTH) & (y > 0) & (y < REACH)
+    gap, index = torch.where(inside, y, torch.full_like(y, float("inf"))).min(dim=1)
+    return index, torch.isfinite(gap)
+
+
+def lead_features(data: Mapping[str, Tensor]) -> Tensor:
+    """``[N, 3]``: gap / REACH, speed along the ego heading (vy), presence (0 rows if none)."""
+    index, present = nearest_lead(data["gt_boxes"], data["agent_mask"])
+    lead = data["gt_boxes"][torch.arange(len(index)), index]
+    feats = torch.stack([lead[:, 1] / REACH, lead[:, 8], torch.ones_like(lead[:, 1])], dim=1)
+    return feats * present[:, None]
+
+
+def lead_future_features(data: Mapping[str, Tensor]) -> Tensor:
+    """``[N, 3 * PLAN_STEPS]``: the lead's true (x, y) / REACH over the plan horizon and its mask."""
+    index, present = nearest_lead(data["gt_boxes"], data["agent_mask"])
+    rows = torch.arange(len(index))
+    mask = data["agent_fut_mask"][rows, index, :PLAN_STEPS] * present[:, None]
+    future = data["agent_fut_traj"][rows, index, :PLAN_STEPS] * mask[..., None] / REACH
+    return torch.cat([future.flatten(1), mask], dim=1)
+
+
+def headroom_report(
+    train: Mapping[str, Tensor], val: Mapping[str, Tensor], seeds: tuple[int, ...] = BLIND_SEEDS
+) -> dict[str, float]:
+    """Val planning L2 avg of each privileged planner (mean over ``seeds``) and its gain."""
+    inputs = {
+        "blind": lambda d: d["ego_status"],
+        "lead": lambda d: torch.cat([d["ego_status"], lead_features(d)], dim=1),
+        "lead_future": lambda d: torch.cat(
+            [d["ego_status"], lead_features(d), lead_future_features(d)], dim=1
+        ),
+    }
+    report: dict[str, float] = {}
+    for name, features in inputs.items():
+        fit = {**train, "ego_status": features(train)}
+        judged = {**val, "ego_status": features(val)}
+        fitted = blind_planner_report(fit, judged, seeds)
+        report[f"{name}_plan_l2_avg"] = fitted["blind_plan_l2_avg"]
+    for name in ("lead", "lead_future"):
+        report[f"{name}_vs_blind"] = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
+    return report
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
+    parser.add_argument("--version", default="v1.0-trainval")
+    parser.add_argument("--val-scenes", type=int, default=8)
+    args = parser.parse_args(argv)
+    dm = NuScenesDataModule(
+        dataroot=args.dataroot, version=args.version, val_scenes=args.val_scenes,
+        num_workers=0, batch_size=32,
+    )  # fmt: skip
+    dm.prepare_data()
+    dm.setup("fit")
+    train = gather(dm.train_dataloader(), PLAN_KEYS + LEAD_KEYS + ("scene_index",))
+    val = gather(dm.val_dataloader(), PLAN_KEYS + LEAD_KEYS)
+    report = headroom_report(train, val)
+    print(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""``scripts/planning_headroom.py``: the privileged inputs are what they claim to be."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.test_baselines import _planning_data
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "planning_headroom.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("planning_headroom", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _boxes(rows: list[tuple[float, float, float]]) -> torch.Tensor:
+    """One sample's boxes from (x, y, vy) rows, lidar frame (x right, y forward)."""
+    boxes = torch.zeros(1, len(rows), 9)
+    for i, (x, y, vy) in enumerate(rows):
+        boxes[0, i, 0], boxes[0, i, 1], boxes[0, i, 8] = x, y, vy
+    return boxes
+
+
+def test_lead_is_the_nearest_agent_in_the_corridor_ahead():
+    script = load_script()
+    # behind the ego, beside the lane, padding (masked) nearest of all, then two in the lane
+    boxes = _boxes([(0.0, -5.0, 1.0), (3.0, 4.0, 1.0), (0.0, 2.0, 9.0), (1.0, 30.0, 5.0),
+                    (-0.5, 12.0, 2.5)])  # fmt: skip
+    mask = torch.tensor([[True, True, False, True, True]])
+    data = {"gt_boxes": boxes, "agent_mask": mask}
+    index, present = script.nearest_lead(boxes, mask)
+    assert index.tolist() == [4] and present.tolist() == [True]
+    assert script.lead_features(data)[0].tolist() == pytest.approx([12.0 / 60.0, 2.5, 1.0])
+    # nobody ahead in the corridor: all-zero features
+    empty = {"gt_boxes": boxes, "agent_mask": torch.tensor([[True, True, False, False, False]])}
+    assert script.lead_features(empty).abs().sum() == 0
+
+
+def test_lead_future_is_that_agents_true_future_over_the_plan_horizon():
+    script = load_script()
+    boxes = _boxes([(0.0, 10.0, 1.0), (0.0, 20.0, 1.0)])
+    future = torch.zeros(1, 2, 12, 2)
+    future[0, 0, :, 1] = torch.arange(1, 13) * 6.0  # the lead: 6 m per step ahead
+    fut_mask = torch.ones(1, 2, 12)
+    fut_mask[0, 0, 4:] = 0  # leaves the annotations after 2 s
+    data = {"gt_boxes": boxes, "agent_mask": torch.ones(1, 2, dtype=torch.bool),
+            "agent_fut_traj": future, "agent_fut_mask": fut_mask}  # fmt: skip
+    feats = script.lead_future_features(data)[0]
+    xy, mask = feats[:12].view(6, 2), feats[12:]
+    assert mask.tolist() == [1, 1, 1, 1, 0, 0]
+    assert (xy[:, 1] * 60).tolist() == pytest.approx([6, 12, 18, 24, 0, 0])
+
+
+def test_headroom_report_fits_every_planner_and_compares_with_blind():
+    script = load_script()
+    train, val = _planning_data(5), _planning_data(2, seed=1)
+    for data in (train, val):
+        n = len(data["command"])
+        data["gt_boxes"] = torch.zeros(n, 3, 9)
+        data["gt_boxes"][:, 0, 1] = torch.linspace(5, 50, n)
+        data["agent_mask"] = torch.ones(n, 3, dtype=torch.bool)
+        data["agent_fut_traj"] = torch.zeros(n, 3, 12, 2)
+        data["agent_fut_mask"] = torch.ones(n, 3, 12)
+    report = script.headroom_report(train, val, seeds=(0,))
+    for name in ("lead", "lead_future"):
+        expected = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
+        assert report[f"{name}_vs_blind"] == pytest.approx(expected)
