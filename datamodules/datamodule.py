@@ -39,6 +39,10 @@ from datamodules import cache, map_raster, nuscenes_reader, targets
 from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, load_image
 from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, MAX_HISTORY, BEVGrid
 
+# Part of the synthetic dataroot's folder name: bump it whenever the generator writes other
+# files for the same seed, so an older dataroot in the cache is never taken for the current one
+# (v2: the CAN bus expansion, which gives the ego's speed at a scene's first sample).
+SYNTHETIC_FORMAT = "v2"
 _PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
 _STRINGS = ("sample_token", "scene_token")
 
@@ -331,7 +335,7 @@ class NuScenesDataModule(LightningDataModule):
         self._train_position: dict[str, int] | None = None  # restored, for the next train loader
 
     def _synthetic_root(self) -> Path:
-        name = f"synthetic-{self.seed}-{self.synthetic_scenes}"
+        name = f"synthetic-{SYNTHETIC_FORMAT}-{self.seed}-{self.synthetic_scenes}"
         if self.image_size != DEFAULT_IMAGE_SIZE:
             name += f"-{self.image_size[0]}x{self.image_size[1]}"
         return self.cache_root / name
@@ -366,6 +370,7 @@ class NuScenesDataModule(LightningDataModule):
             if not f.is_file():
                 raise DatasetFormatError(f"missing nuScenes table {str(f)!r}")
         maps = sorted((self.dataroot / "maps" / "expansion").glob("*.json"))
+        maps += sorted((self.dataroot / "can_bus").glob("*_pose.json"))
         code = [Path(m.__file__) for m in (nuscenes_reader, targets, map_raster)]
         key = cache.cache_key(
             {

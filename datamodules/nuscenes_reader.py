@@ -26,6 +26,45 @@ class DatasetFormatError(ValueError):
     """A dataroot, table, map or image is missing or not in the nuScenes format."""
 
 
+CAN_FIELDS = ("utime", "vel", "accel", "rotation_rate")
+
+
+def can_bus_file(dataroot: str | Path, scene_name: str) -> Path:
+    """Where the nuScenes CAN bus expansion keeps a scene's pose messages."""
+    return Path(dataroot) / "can_bus" / f"{scene_name}_pose.json"
+
+
+def load_can_bus(path: Path) -> np.ndarray:
+    """``[M, 5]`` (utime, speed, accel_long, accel_lat, yaw_rate) of a CAN bus pose file, in
+    time order; the rates are the messages' ego-frame ``vel``, ``accel`` and ``rotation_rate``."""
+    try:
+        messages = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetFormatError(f"CAN bus file {str(path)!r} is not valid JSON: {err}") from err
+    if not isinstance(messages, list) or not messages:
+        raise DatasetFormatError(f"CAN bus file {str(path)!r} must hold a non-empty JSON list")
+    rows = []
+    for i, m in enumerate(messages):
+        missing = [f for f in CAN_FIELDS if not isinstance(m, dict) or f not in m]
+        if missing:
+            raise DatasetFormatError(
+                f"CAN bus file {str(path)!r}, message {i}: missing field(s) {', '.join(missing)}"
+            )
+        try:
+            vel, acc, rate = (np.asarray(m[f], dtype=float) for f in CAN_FIELDS[1:])
+            row = [float(int(m["utime"])), float(np.hypot(vel[0], vel[1])), acc[0], acc[1], rate[2]]
+        except (TypeError, ValueError, IndexError) as err:
+            raise DatasetFormatError(
+                f"CAN bus file {str(path)!r}, message {i}: utime must be an integer and vel, "
+                f"accel, rotation_rate lists of 3 numbers ({err})"
+            ) from err
+        if not np.isfinite(row).all():
+            raise DatasetFormatError(f"CAN bus file {str(path)!r}, message {i}: non-finite value")
+        rows.append(row)
+    out = np.array(rows)
+    return out[np.argsort(out[:, 0], kind="stable")]
+
+
 # table -> fields the reader uses (the devkit's schema has more; extra fields are ignored).
 REQUIRED_FIELDS: dict[str, tuple[str, ...]] = {
     "attribute": ("token", "name"),
@@ -267,7 +306,14 @@ class NuScenesTables:
             ego2global=np.stack(ego2global),
             lidar2global=np.stack([self.sensor2global(sd) for sd in lidar]),
             boxes=[self._frame_boxes(tok) for tok in tokens],
+            can_bus=self.can_bus(scene_index),
         )
+
+    def can_bus(self, scene_index: int) -> np.ndarray | None:
+        """The scene's CAN bus messages (:func:`load_can_bus`), None without the expansion file
+        (real nuScenes lacks it for a few scenes; ego status then comes from the poses)."""
+        path = can_bus_file(self.dataroot, self.scenes[scene_index]["name"])
+        return load_can_bus(path) if path.is_file() else None
 
     def _frame_boxes(self, sample_token: str) -> FrameBoxes:
         rows = []

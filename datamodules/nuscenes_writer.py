@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from datamodules.nuscenes_reader import can_bus_file
 from datamodules.rig import SensorCalibration, camera_rig, lidar_calibration, yaw_quaternion
 from datamodules.scene_types import SceneLog
 from datamodules.spec import CAMERA_NAMES, CATEGORY_TO_DETECTION, DEFAULT_IMAGE_SIZE, LIDAR_NAME
@@ -167,6 +168,8 @@ def write_dataroot(
 
     for sc in scenes:
         _write_scene(dataroot, sc, sensors, grey, tables)
+        if sc.can_bus:
+            write_can_bus(dataroot, sc)
 
     table_dir = dataroot / version
     table_dir.mkdir(parents=True, exist_ok=True)
@@ -311,6 +314,24 @@ def _write_scene(
                 "last_annotation_token": ann_tokens[-1],
             }
         )
+
+
+def write_can_bus(dataroot: Path, sc: SceneLog) -> None:
+    """``can_bus/<scene>_pose.json`` in the expansion's layout (quaternions w, x, y, z)."""
+    path = can_bus_file(dataroot, sc.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    messages = [
+        {
+            "utime": m.utime,
+            "pos": list(m.translation),
+            "orientation": list(yaw_quaternion(m.yaw)),
+            "vel": list(m.velocity),
+            "accel": list(m.acceleration),
+            "rotation_rate": list(m.rotation_rate),
+        }
+        for m in sc.can_bus
+    ]
+    path.write_text(json.dumps(messages, indent=0))
 
 
 def _map_bounds(sc: SceneLog) -> tuple[float, float]:

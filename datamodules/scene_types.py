@@ -39,6 +39,22 @@ class Frame:
 
 
 @dataclass
+class CanPose:
+    """One message of the nuScenes CAN bus expansion's ``<scene>_pose.json``.
+
+    The position and yaw are the ego pose (global frame); the rates are in the ego frame
+    (x forward, y left), as the CAN bus and IMU measure them at that instant.
+    """
+
+    utime: int  # microseconds, the same clock as the keyframe timestamps
+    translation: tuple[float, float, float]
+    yaw: float
+    velocity: tuple[float, float, float]  # m/s, ego frame
+    acceleration: tuple[float, float, float]  # m/s^2, ego frame
+    rotation_rate: tuple[float, float, float]  # rad/s, ego frame
+
+
+@dataclass
 class MapGeometry:
     """Map elements in the global frame, as the nuScenes map expansion stores them."""
 
@@ -50,10 +66,12 @@ class MapGeometry:
 
 @dataclass
 class SceneLog:
-    """A whole scene: its keyframes at 2 Hz and the map of its location."""
+    """A whole scene: its keyframes at 2 Hz, the map of its location and (optionally) the ego's
+    CAN bus pose messages, which carry its speed, acceleration and yaw rate at every instant."""
 
     name: str
     location: str
     description: str
     frames: list[Frame]
     map: MapGeometry
+    can_bus: list[CanPose] = field(default_factory=list)

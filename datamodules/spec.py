@@ -24,7 +24,7 @@ map vectors, ``Hb x Wb`` the BEV grid)::
     lidar2img         float32 [B, N, 4, 4]      lidar frame -> image pixels (homogeneous)
     cam_intrinsic     float32 [B, N, 3, 3]
     cam2lidar         float32 [B, N, 4, 4]
-    ego_status        float32 [B, 4]            EGO_STATUS_FIELDS, from the ego-pose history
+    ego_status        float32 [B, 4]            EGO_STATUS_FIELDS: CAN bus, else ego-pose history
     command           int64   [B]               RIGHT / LEFT / FORWARD
     ego_fut_traj      float32 [B, 6, 2]         future ego (x, y) in the current lidar frame
     ego_fut_mask      float32 [B, 6]            1 where the future sample exists

@@ -50,6 +50,7 @@ class SceneInputs:
     ego2global: np.ndarray  # [S, 4, 4] ego pose at each LIDAR_TOP key frame
     lidar2global: np.ndarray  # [S, 4, 4]
     boxes: list[FrameBoxes]  # S entries
+    can_bus: np.ndarray | None = None  # [M, 5] utime, speed, accel_long, accel_lat, yaw_rate
 
 
 _warned_agent_overflow = False
@@ -115,7 +116,10 @@ def ego_status(ego2global: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
     (p_t - p_{t-1}) / dt, acceleration the difference of the last two velocities, projected on
     the current heading (long) and its left normal (lat); the yaw rate is the wrapped heading
     change over dt. Missing history gives 0: at a scene's first sample everything is 0, at the
-    second the accelerations are 0. Future poses are never used.
+    second the accelerations are 0. Future poses are never used. Only for scenes without the
+    CAN bus expansion (:func:`can_ego_status`): a planner cannot know the speed at a first
+    sample from the poses, and such samples dominated the planning error (one in forty samples,
+    a seventh of the blind planner's mean L2 on the synthetic data).
     """
     out = np.zeros(4)
     if len(ego2global) < 2:
@@ -133,6 +137,19 @@ def ego_status(ego2global: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
         out[1] = acc @ heading
         out[2] = acc @ np.array([-heading[1], heading[0]])
     return out
+
+
+CAN_MAX_AGE_US = 250_000  # an older CAN message does not describe the keyframe
+
+
+def can_ego_status(can_bus: np.ndarray, timestamp_us: int) -> np.ndarray | None:
+    """(speed, accel_long, accel_lat, yaw_rate) of the latest CAN message at or before the
+    keyframe, as UniAD's ``can_bus`` input reads them; None if there is none within
+    ``CAN_MAX_AGE_US``. Unlike :func:`ego_status` it knows the speed at a scene's first sample."""
+    before = np.flatnonzero(can_bus[:, 0] <= timestamp_us)
+    if before.size == 0 or timestamp_us - can_bus[before[-1], 0] > CAN_MAX_AGE_US:
+        return None
+    return can_bus[before[-1], 1:5].copy()
 
 
 def fill_boxes(boxes: np.ndarray, grid: BEVGrid) -> np.ndarray:
@@ -206,8 +223,14 @@ def sample_targets(scene: SceneInputs, frame: int, grid: BEVGrid) -> dict[str, n
         ego_traj[step] = (global2lidar @ scene.lidar2global[later][:, 3])[:2]
         ego_mask[step] = 1.0
 
-    first = max(0, frame - 2)
-    status = ego_status(scene.ego2global[first : frame + 1], scene.timestamps[first : frame + 1])
+    status = None
+    if scene.can_bus is not None:
+        status = can_ego_status(scene.can_bus, int(scene.timestamps[frame]))
+    if status is None:
+        first = max(0, frame - 2)
+        status = ego_status(
+            scene.ego2global[first : frame + 1], scene.timestamps[first : frame + 1]
+        )
 
     occ = np.zeros((OCC_FRAMES, *grid.shape), np.uint8)
     occ_mask = np.zeros(OCC_FRAMES, np.float32)

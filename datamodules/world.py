@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, Simulation
+from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, ActorState, Simulation
 from datamodules.roads import PATH_EXTENSION, PATH_STEP, Layout, Path, build_layout, resample
-from datamodules.scene_types import AgentState, Frame, SceneLog
+from datamodules.scene_types import AgentState, CanPose, Frame, SceneLog
 from datamodules.spec import EGO_LENGTH, EGO_WIDTH, KEYFRAME_HZ, SAMPLES_PER_SCENE
 
 # nuScenes mean box sizes (width, length, height), metres.
@@ -298,11 +298,14 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
     sim = Simulation(sp.actors)
 
     steps_per_sample = round(SIM_HZ / KEYFRAME_HZ)
-    states = []
+    states, ego_track = [], []
     for step in range(samples_per_scene * steps_per_sample):
+        st = sim.state()
         if step % steps_per_sample == 0:
-            states.append(sim.state())
-        sim.step(1.0 / SIM_HZ, sim.state().xy[0])
+            states.append(st)
+        ego_track.append(st)
+        sim.step(1.0 / SIM_HZ, st.xy[0])
+    ego_track.append(sim.state())  # one more for the rates of the last message
 
     ego_xy = np.array([st.xy[0] for st in states])
     dist = np.stack([np.linalg.norm(st.xy - st.xy[0], axis=1) for st in states])  # [T, N]
@@ -343,4 +346,31 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
     description = (
         f"{road_type} road, {lanes} lane(s) per direction, {turns} junction turns on the route"
     )
-    return SceneLog(name, name, description, frames, layout.map)
+    return SceneLog(name, name, description, frames, layout.map, can_bus(ego_track, t0))
+
+
+def can_bus(track: list[ActorState], t0_us: int) -> list[CanPose]:
+    """The ego's CAN bus pose messages at the simulation rate, one per state but the last.
+
+    Speed is the simulated one; acceleration and yaw rate are what the vehicle does over the
+    next simulation step (what an IMU reads at that instant; the planning horizon starts 0.5 s
+    later), the lateral acceleration ``speed * yaw rate``. Positions are the ego frame's origin,
+    as in ``ego_pose``.
+    """
+    dt = 1.0 / SIM_HZ
+    messages = []
+    for k, (now, nxt) in enumerate(zip(track[:-1], track[1:], strict=True)):
+        yaw, speed = float(now.yaw[0]), float(now.speed[0])
+        yaw_rate = float(np.arctan2(np.sin(nxt.yaw[0] - yaw), np.cos(nxt.yaw[0] - yaw))) / dt
+        origin = now.xy[0] - EGO_REAR_AXLE * np.array([np.cos(yaw), np.sin(yaw)])
+        messages.append(
+            CanPose(
+                utime=t0_us + round(k * 1e6 * dt),
+                translation=(float(origin[0]), float(origin[1]), 0.0),
+                yaw=yaw,
+                velocity=(speed, 0.0, 0.0),
+                acceleration=((float(nxt.speed[0]) - speed) / dt, speed * yaw_rate, 0.0),
+                rotation_rate=(0.0, 0.0, yaw_rate),
+            )
+        )
+    return messages
