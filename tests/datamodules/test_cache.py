@@ -54,7 +54,12 @@ def test_changed_table_or_map_content_gets_a_new_folder(dataroot, built, tmp_pat
     changed_tables = _dm(root, cache_dir).cache_folder()
     assert changed_tables != folder
     (root / "maps" / "expansion" / "loc-left.json").write_text("{}")
-    assert _dm(root, cache_dir).cache_folder() not in (folder, changed_tables)
+    changed_maps = _dm(root, cache_dir).cache_folder()
+    assert changed_maps not in (folder, changed_tables)
+    # a CAN bus file appearing changes the ego status, so the targets
+    (root / "can_bus").mkdir()
+    (root / "can_bus" / "scene-0001_pose.json").write_text("[]")
+    assert _dm(root, cache_dir).cache_folder() not in (folder, changed_tables, changed_maps)
 
 
 def test_unfinished_build_is_not_read(dataroot, built, tmp_path):
