@@ -88,7 +88,8 @@ class UniADMini(EndToEndModel):
       4x downsampled BEV; dice + BCE against ``occ_future``.
     * Plan: the ego motion queries with the command embedding (max over modes) plus an ego-status
       embedding attend to the agents' motion queries and BEV (``plan_layers`` rounds); 6
-      cumulative waypoint offsets on the constant speed / yaw-rate rollout of ``ego_status``;
+      cumulative waypoint offsets on the constant acceleration / yaw-rate rollout of
+      ``ego_status`` (:func:`~ma2t_pl.models.layers.kinematic_prior`);
       masked L2 plus UniAD's three-margin collision term.
 
     ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;

@@ -45,6 +45,7 @@ from ma2t_pl.models.layers import (
     checked_command,
     decode_boxes,
     grid_to_unit,
+    kinematic_prior,
     mlp,
     standardise,
     unit_to_grid,
@@ -95,7 +96,9 @@ class VADMini(EndToEndModel):
       winner-takes-all on GT-matched queries.
     * Plan: an ego query (learned + ego-status embedding) attends to the agents' motion queries
       (max over modes), then to the map queries, and outputs a 6-step trajectory per command
-      (``plan_trajs_per_command [B, 3, 6, 2]``); ``plan_traj`` is the one of ``batch['command']``.
+      (``plan_trajs_per_command [B, 3, 6, 2]``) as cumulative offsets on the constant
+      acceleration / yaw-rate rollout of ``ego_status`` (the same prior as UniAD-mini's; VAD
+      itself regresses the offsets from zero); ``plan_traj`` is the one of ``batch['command']``.
       Loss: L1 on the GT command's trajectory plus the collision term.
 
     ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;
@@ -197,7 +200,8 @@ class VADMini(EndToEndModel):
         ego = self.plan_agent_attn(ego, self.plan_agent(motion_ctx).amax(dim=2))
         ego = self.plan_map_attn(ego, map_ctx)
         ego = self.inject("plan", standardise(ego))
-        plans = self.plan_head(ego.squeeze(1)).view(b, len(COMMAND_NAMES), PLAN_STEPS, 2).cumsum(2)
+        residual = self.plan_head(ego.squeeze(1)).view(b, len(COMMAND_NAMES), PLAN_STEPS, 2)
+        plans = kinematic_prior(batch["ego_status"], PLAN_STEPS).unsqueeze(1) + residual.cumsum(2)
         out["plan_trajs_per_command"] = plans
         out["plan_traj"] = plans[
             torch.arange(b, device=plans.device), checked_command(batch["command"])

@@ -91,6 +91,16 @@ def test_kinematic_prior_goes_straight_ahead_and_turns_left_with_positive_yaw_ra
     torch.testing.assert_close(prior[1], torch.stack([first, first + second]))
 
 
+def test_kinematic_prior_accelerates_and_a_braking_ego_stops_without_reversing() -> None:
+    # 4 m/s, +2 m/s^2: x = 4 t + t^2 at t = 0.5, 1, 1.5, 2 s
+    # 4 m/s, -4 m/s^2: stops after 1 s, 1.5 m then 0.5 m, then stays
+    status = torch.tensor([[4.0, 2.0, 0.0, 0.0], [4.0, -4.0, 0.0, 0.0]])
+    prior = kinematic_prior(status, 4)
+    torch.testing.assert_close(prior[0, :, 1], torch.tensor([2.25, 5.0, 8.25, 12.0]))
+    torch.testing.assert_close(prior[1, :, 1], torch.tensor([1.5, 2.0, 2.0, 2.0]))
+    assert prior[..., 0].abs().max() < 1e-6  # straight ahead (cos of 90 degrees)
+
+
 def test_plan_is_the_kinematic_prior_plus_the_residual() -> None:
     model = small_model("uniad_mini")
     with torch.no_grad():

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from datamodules.spec import MAP_VECTOR_CLASSES, MAP_VECTOR_POINTS
+from ma2t_pl.models.layers import kinematic_prior
 from ma2t_pl.models.vad_mini import VADMini
 from tests.fake_batch import make_batch
 from tests.models.model_checks import (
@@ -46,6 +47,18 @@ def test_plan_traj_is_the_given_commands_trajectory(model: VADMini) -> None:
     assert torch.equal(out["plan_traj"][1], per_command[1, 0])
 
 
+def test_plans_are_the_kinematic_prior_plus_a_residual_per_command() -> None:
+    model = small_model("vad_mini")
+    with torch.no_grad():
+        model.plan_head[-1].weight.zero_()
+        model.plan_head[-1].bias.zero_()
+    batch = make_batch(2)
+    per_command = model(batch).outputs["plan_trajs_per_command"]
+    prior = kinematic_prior(batch["ego_status"], 6)
+    for command in range(3):
+        torch.testing.assert_close(per_command[:, command], prior)
+
+
 def test_plan_loss_reads_only_the_gt_commands_trajectory(model: VADMini) -> None:
     batch = make_batch(1)
     out = model(batch)
@@ -68,9 +81,11 @@ def test_deterministic_given_the_seed() -> None:
 
 
 def test_losses_decrease_when_overfitting_one_batch() -> None:
-    # 60 steps: on one batch the motion loss swings between 7 and 19 as the matched queries
-    # change, and 30 steps ended at 10.7 (from 12.5) or below 8 depending on float round-off.
-    check_overfits_one_batch("vad_mini", steps=60)
+    # As UniAD-mini's: Motion starts from the detected centres and velocities, so it fits only
+    # once the heatmap has found the agents; until about step 60 its loss swings between 7 and
+    # 19 as the matched queries change (whether step 60 ended below 0.8 x the start was float
+    # luck), after step 80 it stays below 9 (from 12.5).
+    check_overfits_one_batch("vad_mini", steps=120)
 
 
 def test_an_unknown_command_is_a_clear_error(model: VADMini) -> None:
