@@ -370,11 +370,11 @@ class NuScenesDataModule(LightningDataModule):
             if not f.is_file():
                 raise DatasetFormatError(f"missing nuScenes table {str(f)!r}")
         maps = sorted((self.dataroot / "maps" / "expansion").glob("*.json"))
-        maps += sorted((self.dataroot / "can_bus").glob("*_pose.json"))
+        can_bus = sorted((self.dataroot / "can_bus").glob("*_pose.json"))
         code = [Path(m.__file__) for m in (nuscenes_reader, targets, map_raster)]
         key = cache.cache_key(
             {
-                "data": cache.files_digest(files + maps, self.dataroot),
+                "data": cache.files_digest(files + maps + can_bus, self.dataroot),
                 "code": cache.files_digest(code, code[0].parent),
                 "version": self.version,
                 "image_size": list(self.image_size),

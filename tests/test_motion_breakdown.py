@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -12,16 +9,7 @@ import torch
 
 from ma2t_pl.metrics.motion import MotionMetric
 from tests.metrics.test_motion import _scene
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "motion_error_breakdown.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("motion_error_breakdown", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+from tests.script_loading import load_script
 
 
 def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
@@ -30,7 +18,9 @@ def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
     metric = MotionMetric()
     metric.update(out, batch)
     expected = {k: float(v) for k, v in metric.compute().items()}
-    rows = load_script().breakdown(lambda b: SimpleNamespace(outputs=out), [batch])
+    rows = load_script("motion_error_breakdown").breakdown(
+        lambda b: SimpleNamespace(outputs=out), [batch]
+    )
     assert len(rows["min_ade"]) == expected["motion_matched"] == 2
     assert float(rows["min_ade"].mean()) == pytest.approx(expected["motion_min_ade"])
     assert float(rows["cv_oracle_ade"].mean()) == pytest.approx(expected["motion_cv_min_ade"])
@@ -49,7 +39,9 @@ def test_centre_error_splits_along_and_across_the_ray_from_the_ego():
     out, batch = _scene()
     batch["img"] = torch.zeros(1, 6, 3, 4, 4)
     out["det_boxes"][0, 1, 0:2] = torch.tensor([10.4, 0.3])  # pedestrian at (10, 0): 0.4 deeper
-    rows = load_script().breakdown(lambda b: SimpleNamespace(outputs=out), [batch])
+    rows = load_script("motion_error_breakdown").breakdown(
+        lambda b: SimpleNamespace(outputs=out), [batch]
+    )
     assert float(rows["centre_error"][1]) == pytest.approx(0.5)
     assert float(rows["centre_error_along_ray"][1]) == pytest.approx(0.4)
     assert float(rows["centre_error_across_ray"][1]) == pytest.approx(0.3)
@@ -73,6 +65,6 @@ def test_the_script_runs_on_a_checkpoint_and_a_split(
         "--history", "1", "--model-arg", "dim=8", "--model-arg", "num_queries=8",
         "--model-arg", "bev_size=[8, 8]", "--model-arg", "image_stride=4",
     ]  # fmt: skip
-    load_script().main(args)
+    load_script("motion_error_breakdown").main(args)
     out = capsys.readouterr().out
     assert f"({split}):" in out and "velocity_error" in out

@@ -2,24 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
+from tests.script_loading import load_script
 from tests.test_baselines import _planning_data
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "planning_headroom.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("planning_headroom", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def _boxes(rows: list[tuple[float, float, float]]) -> torch.Tensor:
@@ -31,7 +18,7 @@ def _boxes(rows: list[tuple[float, float, float]]) -> torch.Tensor:
 
 
 def test_lead_is_the_nearest_agent_in_the_corridor_ahead():
-    script = load_script()
+    script = load_script("planning_headroom")
     # behind the ego, beside the lane, padding (masked) nearest of all, then two in the lane
     boxes = _boxes([(0.0, -5.0, 1.0), (3.0, 4.0, 1.0), (0.0, 2.0, 9.0), (1.0, 30.0, 5.0),
                     (-0.5, 12.0, 2.5)])  # fmt: skip
@@ -46,7 +33,7 @@ def test_lead_is_the_nearest_agent_in_the_corridor_ahead():
 
 
 def test_lead_future_is_that_agents_true_future_over_the_plan_horizon():
-    script = load_script()
+    script = load_script("planning_headroom")
     boxes = _boxes([(0.0, 10.0, 1.0), (0.0, 20.0, 1.0)])
     future = torch.zeros(1, 2, 12, 2)
     future[0, 0, :, 1] = torch.arange(1, 13) * 6.0  # the lead: 6 m per step ahead
@@ -61,7 +48,7 @@ def test_lead_future_is_that_agents_true_future_over_the_plan_horizon():
 
 
 def test_headroom_report_fits_every_planner_and_compares_with_blind():
-    script = load_script()
+    script = load_script("planning_headroom")
     train, val = _planning_data(5), _planning_data(2, seed=1)
     for data in (train, val):
         n = len(data["command"])
