@@ -24,6 +24,7 @@ from ma2t_pl.models.losses import masked_l2_loss
 
 PLAN_KEYS = ("ego_status", "command", "ego_fut_traj", "ego_fut_mask")
 BLIND_SEEDS = (0, 1, 2)
+BLIND_MAX_STEPS = 3000  # the most Adam steps the held-out curve may choose
 HOLDOUT_EVERY = 5  # every fifth training scene picks the blind planner's training length
 MOTION_KEYS = ("gt_boxes", "agent_mask", "agent_fut_traj", "agent_fut_mask")
 
@@ -147,7 +148,7 @@ def holdout_split(
 
 
 def select_blind_steps(
-    train: Mapping[str, Tensor], seed: int, max_steps: int = 3000, eval_every: int = 100
+    train: Mapping[str, Tensor], seed: int, max_steps: int = BLIND_MAX_STEPS, eval_every: int = 100
 ) -> int:
     """The number of Adam steps with the lowest held-out error (``max_steps`` with one scene).
 
@@ -164,14 +165,17 @@ def select_blind_steps(
 
 
 def blind_planner_report(
-    train: Mapping[str, Tensor], val: Mapping[str, Tensor], seeds: tuple[int, ...] = BLIND_SEEDS
+    train: Mapping[str, Tensor],
+    val: Mapping[str, Tensor],
+    seeds: tuple[int, ...] = BLIND_SEEDS,
+    max_steps: int = BLIND_MAX_STEPS,
 ) -> dict[str, float]:
     """The blind planner's val L2 at 1/2/3 s, the mean over ``seeds``; per seed, its avg and the
     step count chosen on held-out training scenes (then trained on the whole training split)."""
     runs = []
     report: dict[str, float] = {}
     for seed in seeds:
-        steps = select_blind_steps(train, seed)
+        steps = select_blind_steps(train, seed, max_steps)
         model, _ = fit_blind_planner(train, steps, seed)
         runs.append(plan_l2_at_steps(model.plan(val), val["ego_fut_traj"], val["ego_fut_mask"]))
         report[f"blind_seed{seed}_steps"] = float(steps)
@@ -198,7 +202,9 @@ def constant_velocity_motion(val: Mapping[str, Tensor]) -> dict[str, float]:
 
 
 def baseline_report(
-    train_batches: Iterable[Mapping[str, Any]], val_batches: Iterable[Mapping[str, Any]]
+    train_batches: Iterable[Mapping[str, Any]],
+    val_batches: Iterable[Mapping[str, Any]],
+    blind_max_steps: int = BLIND_MAX_STEPS,
 ) -> dict[str, float]:
     """Every trivial baseline on the validation split, as one flat dict of floats."""
 
@@ -208,7 +214,7 @@ def baseline_report(
     means = command_mean_planner(train)
     cm = plan_l2_at_steps(means[val["command"]], val["ego_fut_traj"], val["ego_fut_mask"])
     report.update({f"command_mean_{k}": v for k, v in cm.items()})
-    report.update(blind_planner_report(train, val))
+    report.update(blind_planner_report(train, val, max_steps=blind_max_steps))
     report.update(constant_velocity_motion(val))
     report["map_iou_all_background"] = 0.0
     report["occ_iou_all_background"] = 0.0

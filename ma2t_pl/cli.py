@@ -89,7 +89,17 @@ def baselines_main(args: list[str]) -> dict[str, float]:
     parser.add_argument("--val-scenes", type=int, default=8)
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--out", type=Path, default=None, help="also write the numbers as JSON")
+    parser.add_argument(
+        "--blind-max-steps",
+        type=int,
+        default=3000,
+        help="most Adam steps of the blind planner (the held-out curve picks up to this many)",
+    )
     ns = parser.parse_args(args)
+    if ns.blind_max_steps < 100:
+        parser.error(
+            f"--blind-max-steps must be >= 100 (one held-out evaluation), got {ns.blind_max_steps}"
+        )
 
     import json
 
@@ -106,7 +116,7 @@ def baselines_main(args: list[str]) -> dict[str, float]:
     )
     dm.prepare_data()
     dm.setup("fit")
-    report = baseline_report(dm.train_dataloader(), dm.val_dataloader())
+    report = baseline_report(dm.train_dataloader(), dm.val_dataloader(), ns.blind_max_steps)
     text = json.dumps(report, indent=2)
     print(text)
     if ns.out is not None:

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.spec import PLAN_STEPS
-from ma2t_pl.baselines import BLIND_SEEDS, PLAN_KEYS, blind_planner_report, gather
+from ma2t_pl.baselines import BLIND_MAX_STEPS, BLIND_SEEDS, PLAN_KEYS, blind_planner_report, gather
 
 LANE_HALF_WIDTH = 1.8  # metres either side of the ego's heading line (lidar x)
 REACH = 60.0  # metres ahead (lidar y)
@@ -62,7 +62,10 @@ def lead_future_features(data: Mapping[str, Tensor]) -> Tensor:
 
 
 def headroom_report(
-    train: Mapping[str, Tensor], val: Mapping[str, Tensor], seeds: tuple[int, ...] = BLIND_SEEDS
+    train: Mapping[str, Tensor],
+    val: Mapping[str, Tensor],
+    seeds: tuple[int, ...] = BLIND_SEEDS,
+    max_steps: int = BLIND_MAX_STEPS,
 ) -> dict[str, float]:
     """Val planning L2 avg of each privileged planner (mean over ``seeds``) and its gain."""
     inputs = {
@@ -76,7 +79,7 @@ def headroom_report(
     for name, features in inputs.items():
         fit = {**train, "ego_status": features(train)}
         judged = {**val, "ego_status": features(val)}
-        fitted = blind_planner_report(fit, judged, seeds)
+        fitted = blind_planner_report(fit, judged, seeds, max_steps)
         report[f"{name}_plan_l2_avg"] = fitted["blind_plan_l2_avg"]
     for name in ("lead", "lead_future"):
         report[f"{name}_vs_blind"] = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1

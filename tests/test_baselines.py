@@ -116,7 +116,7 @@ def test_blind_planner_fits_the_mean_displacement_not_the_squared_error():
 
 def test_blind_report_is_the_mean_over_seeds():
     train, val = _planning_data(5), _planning_data(2, seed=1)
-    report = blind_planner_report(train, val, seeds=(0, 1))
+    report = blind_planner_report(train, val, seeds=(0, 1), max_steps=600)
     per_seed = [report["blind_seed0_plan_l2_avg"], report["blind_seed1_plan_l2_avg"]]
     assert report["blind_plan_l2_avg"] == pytest.approx(sum(per_seed) / 2)
     assert all(report[f"blind_seed{s}_steps"] % 100 == 0 for s in (0, 1))
@@ -131,6 +131,7 @@ def test_baselines_command_reports_every_baseline(small_dataroot, tmp_path):
             "--val-scenes=1",
             f"--cache-dir={tmp_path}",
             f"--out={tmp_path / 'b.json'}",
+            "--blind-max-steps=300",
         ]
     )
     # four-sample scenes: no 3 s future exists, so only the 1 s values are defined
@@ -138,3 +139,9 @@ def test_baselines_command_reports_every_baseline(small_dataroot, tmp_path):
         assert math.isfinite(report[key])
     assert math.isnan(report["blind_plan_l2_3s"])
     assert (tmp_path / "b.json").is_file()
+
+
+def test_baselines_command_refuses_too_few_blind_steps(capsys):
+    with pytest.raises(SystemExit):
+        main(["baselines", "--blind-max-steps=50"])
+    assert "--blind-max-steps must be >= 100" in capsys.readouterr().err

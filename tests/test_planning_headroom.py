@@ -57,7 +57,7 @@ def test_headroom_report_fits_every_planner_and_compares_with_blind():
         data["agent_mask"] = torch.ones(n, 3, dtype=torch.bool)
         data["agent_fut_traj"] = torch.zeros(n, 3, 12, 2)
         data["agent_fut_mask"] = torch.ones(n, 3, 12)
-    report = script.headroom_report(train, val, seeds=(0,))
+    report = script.headroom_report(train, val, seeds=(0,), max_steps=600)
     for name in ("lead", "lead_future"):
         expected = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
         assert report[f"{name}_vs_blind"] == pytest.approx(expected)
