@@ -284,7 +284,9 @@ class NuScenesDataModule(LightningDataModule):
         bev_grid: the BEV raster all map / occupancy targets use.
         cache_dir: cache root (default ``$MA2T_CACHE`` or ``~/.cache/ma2t-pl``).
         split: ``"tail"`` (last ``val_scenes`` scenes by name are val) or ``"official"``.
-        generate_if_missing: generate the synthetic dataroot at ``dataroot`` if it is absent.
+        generate_if_missing: also generate the synthetic dataroot at an explicit ``dataroot``
+            that is absent. Off by default: a mistyped path to real data must fail, not quietly
+            train on synthetic scenes (``dataroot: null`` always generates into the cache).
         history: previous keyframes per sample (0 to MAX_HISTORY; a model with ``history: T``
             needs ``T``).
     """
@@ -300,7 +302,7 @@ class NuScenesDataModule(LightningDataModule):
         cache_dir: str | None = None,
         split: str = "tail",
         val_scenes: int = 8,
-        generate_if_missing: bool = True,
+        generate_if_missing: bool = False,
         synthetic_scenes: int = 38,
         seed: int = 0,
         history: int = 0,
@@ -324,10 +326,10 @@ class NuScenesDataModule(LightningDataModule):
         self.cache_root = Path(cache_dir) if cache_dir else cache.default_cache_root()
         self.split = split
         self.val_scenes = val_scenes
-        self.generate_if_missing = generate_if_missing
         self.synthetic_scenes = synthetic_scenes
         self.seed = seed
         self.history = history
+        self.generate_if_missing = generate_if_missing or not dataroot
         self.dataroot = Path(dataroot) if dataroot else self._synthetic_root()
         self.train_set: NuScenesSamples | None = None
         self.val_set: NuScenesSamples | None = None
@@ -341,8 +343,15 @@ class NuScenesDataModule(LightningDataModule):
         return self.cache_root / name
 
     def _ensure_dataroot(self) -> None:
-        if self.dataroot.exists() or not self.generate_if_missing:
+        if self.dataroot.exists():
             return
+        if not self.generate_if_missing:
+            raise DatasetFormatError(
+                f"data.dataroot {str(self.dataroot)!r} does not exist. Give the folder that "
+                f"holds {self.version}/ (and samples/, maps/), or dataroot: null for the "
+                "synthetic scenes in the cache, or make synthetic ones there with "
+                f"`ma2t data generate --out {self.dataroot}` (or data.generate_if_missing: true)"
+            )
         from datamodules.generate import generate_dataroot
 
         tmp = self.dataroot.with_name(f".{self.dataroot.name}.tmp-{os.getpid()}")

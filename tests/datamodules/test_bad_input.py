@@ -104,3 +104,24 @@ def test_missing_and_broken_map_expansion(broken):
     path.unlink()
     with pytest.raises(DatasetFormatError, match="loc-straight"):
         tables.map_file("loc-straight")
+
+
+def test_a_missing_dataroot_is_an_error_not_synthetic_data(tmp_path):
+    # a mistyped path to real data must not quietly become 38 synthetic scenes
+    missing = tmp_path / "nuscenes-typo"
+    dm = NuScenesDataModule(str(missing), cache_dir=str(tmp_path / "c"))
+    with pytest.raises(
+        DatasetFormatError, match=r"data\.dataroot .*nuscenes-typo.* does not exist"
+    ):
+        dm.prepare_data()
+    assert not missing.exists()
+
+
+def test_generation_at_an_explicit_dataroot_only_when_asked(tmp_path):
+    target = tmp_path / "made-here"
+    dm = NuScenesDataModule(
+        str(target), cache_dir=str(tmp_path / "c"), generate_if_missing=True,
+        synthetic_scenes=1, image_size=(32, 18),
+    )  # fmt: skip
+    dm._ensure_dataroot()  # what prepare_data does first; the preprocessing is tested elsewhere
+    assert len(json.loads((target / "v1.0-trainval" / "scene.json").read_text())) == 1
