@@ -11,6 +11,7 @@ one untimed then one timed step each, as in ``step_time.py``::
 from __future__ import annotations
 
 import argparse
+import statistics
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -21,7 +22,7 @@ import ma2t_pl.models.layers as layers
 from benchmarks.step_time import (
     first_batch,
     inner_step,
-    interleaved_median_times,
+    interleaved_times,
     method_settings,
     train_step,
 )
@@ -74,7 +75,8 @@ def main(argv: list[str] | None = None) -> None:
             m, o, batch, None, 0.0, False
         )
         steps[f"{name} inner"] = lambda m=model: inner_step(m, batch, one_iteration, False)
-    times = interleaved_median_times(steps, warmup=1, repeats=args.rounds)
+    rounds = interleaved_times(steps, warmup=1, repeats=args.rounds)
+    times = {name: statistics.median(values) for name, values in rounds.items()}
     for name in models:
         clean, inner = times[f"{name} clean"], times[f"{name} inner"]
         print(

@@ -8,7 +8,9 @@ settings of each method (points, budgets, steps, clean-loss weight) are read fro
 trains its own copy of the same starting weights, and the steps are interleaved: each of
 ``--repeats`` rounds (after ``--warmup`` rounds) runs every method in turn, one untimed step
 then one timed step, and a method's time is its median over the rounds. A slow spell of the
-machine then hits all methods alike instead of the one that happened to be running.
+machine then hits all methods alike instead of the one that happened to be running. A method's
+ratio to the clean step is the median of its per-round ratios, printed with their quartiles
+``[x q1 - x q3]`` so the machine's noise is in view next to the figure.
 
 ``--precision bf16-mixed`` runs every step, inner loop included, under
 ``torch.autocast(<device>, dtype=torch.bfloat16)``, and the attack strength (the DWAA-weighted
@@ -124,10 +126,10 @@ def attack_strength(
     return adv - clean
 
 
-def interleaved_median_times(
+def interleaved_times(
     steps: dict[str, Callable[[], None]], warmup: int, repeats: int
-) -> dict[str, float]:
-    """Median seconds of each step over ``repeats`` rounds that run every step in turn.
+) -> dict[str, list[float]]:
+    """Seconds of each step in each of ``repeats`` rounds that run every step in turn.
 
     In a round each step runs twice and only the second run is timed: a step that directly
     follows another method's (a clean step after five PGD iterations) runs about 9 % slower on
@@ -142,7 +144,20 @@ def interleaved_median_times(
             step()
             if round_index >= warmup:
                 times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(values) for name, values in times.items()}
+    return times
+
+
+def paired_ratio(times: list[float], clean: list[float]) -> tuple[float, float, float]:
+    """Median and quartiles of the per-round ratio to the clean step of the same round.
+
+    Rounds are seconds apart, so a slow spell of a shared machine hits both steps of a round;
+    the ratio of two medians taken over different rounds moved by +-0.3 between runs here.
+    """
+    ratios = sorted(t / c for t, c in zip(times, clean, strict=True))
+    if len(ratios) < 2:
+        return ratios[0], ratios[0], ratios[0]
+    q1, _, q3 = statistics.quantiles(ratios, n=4, method="inclusive")
+    return statistics.median(ratios), q1, q3
 
 
 @contextlib.contextmanager
@@ -248,16 +263,20 @@ def main(argv: list[str] | None = None) -> None:
             inner_steps[method] = adversary.steps
             steps[f"{method} inner"] = lambda m=own, o=one: inner_step(m, batch, o, bf16)
 
-    results = interleaved_median_times(steps, args.warmup, args.repeats)
+    rounds = interleaved_times(steps, args.warmup, args.repeats)
+    results = {name: statistics.median(values) for name, values in rounds.items()}
     for method in methods:
-        ratio = results[method] / results["clean"]
+        ratio, q1, q3 = paired_ratio(rounds[method], rounds["clean"])
+        spread = "" if method == "clean" else f" [x{q1:.2f}-x{q3:.2f}]"
         strength = strengths[method]
         if method in inner_steps:
             inner = results[f"{method} inner"]
-            floor = 1 + inner_steps[method] * inner / results["clean"]
+            inner_ratio, _, _ = paired_ratio(rounds[f"{method} inner"], rounds["clean"])
+            floor = 1 + inner_steps[method] * inner_ratio
             strength += f"   inner step {inner:.3f} s, floor x{floor:.2f}"
         print(
-            f"{method:>6}{labels[method]:<16} {results[method]:8.3f} s  x{ratio:5.2f}{strength}",
+            f"{method:>6}{labels[method]:<16} {results[method]:8.3f} s  x{ratio:5.2f}{spread}"
+            f"{strength}",
             flush=True,
         )
 

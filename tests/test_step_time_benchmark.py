@@ -36,3 +36,12 @@ def test_attention_layout_benchmark_compares_equal_models(capsys: pytest.Capture
     assert difference and float(difference.group(1)) < 1e-4, out
     for name in ("nn.MultiheadAttention", "MultiHeadAttention"):
         assert re.search(rf"{re.escape(name)}: clean step \d+\.\d+ s, inner iteration", out), out
+
+
+def test_the_ratio_pairs_each_round_with_its_clean_step():
+    # a slow spell in round 2 doubles both steps: the paired ratio stays 4, the median of each
+    # method over the rounds would give 8 / 2 = 4 here only by luck of the order
+    ratio, q1, q3 = step_time.paired_ratio([4.0, 8.0, 4.4], [1.0, 2.0, 1.0])
+    assert ratio == pytest.approx(4.0)
+    assert (q1, q3) == pytest.approx((4.0, 4.2))
+    assert step_time.paired_ratio([3.0], [1.0]) == (3.0, 3.0, 3.0)
