@@ -10,6 +10,8 @@ and curves and turns that need slowing, so its own speed and command alone do no
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, ActorState, Simulation
@@ -268,8 +270,20 @@ def scene_name(seed: int, index: int) -> str:
     return f"synth-{seed}-{index:04d}"
 
 
-def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCENE) -> SceneLog:
-    """Scene ``index`` of the dataset with ``seed``: roads, traffic, ego route, 2 Hz keyframes."""
+@dataclass
+class SceneSetup:
+    """A scene before it runs: its road, its actors (the ego first) and their simulation."""
+
+    name: str
+    road_type: str
+    lanes: int
+    layout: Layout
+    actors: list[Actor]
+    simulation: Simulation
+
+
+def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCENE) -> SceneSetup:
+    """Scene ``index`` of the dataset with ``seed`` at its first instant (all random draws)."""
     if samples_per_scene < 1:
         raise ValueError(f"samples_per_scene must be >= 1, got {samples_per_scene}")
     rng = np.random.default_rng([seed, index])
@@ -295,7 +309,19 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
     )
     sp.actors.append(ego)
     _populate(sp, layout, ego, cruise, duration)
-    sim = Simulation(sp.actors)
+    return SceneSetup(name, road_type, lanes, layout, sp.actors, Simulation(sp.actors))
+
+
+def ego_frame_origin(state: ActorState) -> np.ndarray:
+    """The ego frame's origin (rear axle) in world x, y: what ``ego_pose`` records."""
+    yaw = float(state.yaw[0])
+    return state.xy[0] - EGO_REAR_AXLE * np.array([np.cos(yaw), np.sin(yaw)])
+
+
+def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCENE) -> SceneLog:
+    """Scene ``index`` of the dataset with ``seed``: roads, traffic, ego route, 2 Hz keyframes."""
+    setup = build_scene(seed, index, samples_per_scene)
+    name, layout, sim = setup.name, setup.layout, setup.simulation
 
     steps_per_sample = round(SIM_HZ / KEYFRAME_HZ)
     states, ego_track = [], []
@@ -307,16 +333,15 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
         sim.step(1.0 / SIM_HZ, st.xy[0])
     ego_track.append(sim.state())  # one more for the rates of the last message
 
-    ego_xy = np.array([st.xy[0] for st in states])
     dist = np.stack([np.linalg.norm(st.xy - st.xy[0], axis=1) for st in states])  # [T, N]
     near = dist < ANNOTATION_RADIUS
     frames = []
     t0 = TIMESTAMP_ORIGIN_US + index * 60_000_000
     for t, st in enumerate(states):
         yaw = float(st.yaw[0])
-        origin = ego_xy[t] - EGO_REAR_AXLE * np.array([np.cos(yaw), np.sin(yaw)])
+        origin = ego_frame_origin(st)
         agents = []
-        for i, actor in enumerate(sp.actors[1:], start=1):
+        for i, actor in enumerate(setup.actors[1:], start=1):
             seen = np.flatnonzero(near[:, i])
             if len(seen) == 0 or not (seen[0] <= t <= seen[-1]):
                 continue  # annotated over one contiguous stretch of frames
@@ -344,7 +369,8 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
         )
     turns = sum(p.kind == "junction" and p.turn != 0 for p in layout.pieces)
     description = (
-        f"{road_type} road, {lanes} lane(s) per direction, {turns} junction turns on the route"
+        f"{setup.road_type} road, {setup.lanes} lane(s) per direction, "
+        f"{turns} junction turns on the route"
     )
     return SceneLog(name, name, description, frames, layout.map, can_bus(ego_track, t0))
 
@@ -362,7 +388,7 @@ def can_bus(track: list[ActorState], t0_us: int) -> list[CanPose]:
     for k, (now, nxt) in enumerate(zip(track[:-1], track[1:], strict=True)):
         yaw, speed = float(now.yaw[0]), float(now.speed[0])
         yaw_rate = float(np.arctan2(np.sin(nxt.yaw[0] - yaw), np.cos(nxt.yaw[0] - yaw))) / dt
-        origin = now.xy[0] - EGO_REAR_AXLE * np.array([np.cos(yaw), np.sin(yaw)])
+        origin = ego_frame_origin(now)
         messages.append(
             CanPose(
                 utime=t0_us + round(k * 1e6 * dt),
