@@ -9,11 +9,14 @@ on held-out training scenes, mean of three seeds):
   ``LANE_HALF_WIDTH`` of the ego's heading line and ``REACH`` metres ahead): its gap and its
   speed along the ego's heading, and whether there is one;
 * ``lead_future``: plus that agent's true positions over the next 3 s (a cheat: no planner can
-  know them; it bounds what predicting the lead perfectly would be worth).
+  know them; it bounds what predicting the lead perfectly would be worth);
+* ``agents``: plus the ``NEAREST_AGENTS`` true agents nearest to the ego, wherever they are
+  (position, velocity, presence; nearest first): all a perfect detector and tracker would
+  give a planner, in a form a small MLP can read.
 
-A camera model sees less than ``lead`` and no more than the world shows; if even
-``lead_future`` stays far from 20 % below ``blind``, the planning target asks for more than a
-single frame of this synthetic world holds::
+What a frame of the world holds is measured by ``scripts/ego_predictability.py`` (nearly all
+of the ego's future); these fits measure how much of it a planner learns from the training
+scenes at hand::
 
     python scripts/planning_headroom.py [--dataroot DIR --version v1.0-mini] [--val-scenes 8]
 """
@@ -33,6 +36,7 @@ from ma2t_pl.baselines import BLIND_MAX_STEPS, BLIND_SEEDS, PLAN_KEYS, blind_pla
 
 LANE_HALF_WIDTH = 1.8  # metres either side of the ego's heading line (lidar x)
 REACH = 60.0  # metres ahead (lidar y)
+NEAREST_AGENTS = 8
 LEAD_KEYS = ("gt_boxes", "agent_mask", "agent_fut_traj", "agent_fut_mask")
 
 
@@ -50,6 +54,25 @@ def lead_features(data: Mapping[str, Tensor]) -> Tensor:
     lead = data["gt_boxes"][torch.arange(len(index)), index]
     feats = torch.stack([lead[:, 1] / REACH, lead[:, 8], torch.ones_like(lead[:, 1])], dim=1)
     return feats * present[:, None]
+
+
+def nearest_agents_features(data: Mapping[str, Tensor], k: int = NEAREST_AGENTS) -> Tensor:
+    """``[N, 5 k]``: the ``k`` nearest true agents, nearest first: x / REACH, y / REACH, vx, vy
+    and presence (all zero for an absent slot)."""
+    boxes, mask = data["gt_boxes"], data["agent_mask"].bool()
+    dist = torch.where(mask, boxes[..., :2].norm(dim=-1), torch.full_like(boxes[..., 0], 1e9))
+    if dist.shape[1] < k:  # fewer agent slots than k: pad with absent ones
+        pad = k - dist.shape[1]
+        dist = torch.nn.functional.pad(dist, (0, pad), value=1e9)
+        boxes = torch.nn.functional.pad(boxes, (0, 0, 0, pad))
+        mask = torch.nn.functional.pad(mask, (0, pad))
+    order = dist.argsort(dim=1)[:, :k]
+    picked = boxes.gather(1, order[..., None].expand(-1, -1, boxes.shape[-1]))
+    present = mask.gather(1, order).to(boxes.dtype)
+    feats = torch.cat(
+        [picked[..., :2] / REACH, picked[..., 7:9], torch.ones_like(present)[..., None]], dim=-1
+    )
+    return (feats * present[..., None]).flatten(1)
 
 
 def lead_future_features(data: Mapping[str, Tensor]) -> Tensor:
@@ -74,6 +97,7 @@ def headroom_report(
         "lead_future": lambda d: torch.cat(
             [d["ego_status"], lead_features(d), lead_future_features(d)], dim=1
         ),
+        "agents": lambda d: torch.cat([d["ego_status"], nearest_agents_features(d)], dim=1),
     }
     report: dict[str, float] = {}
     for name, features in inputs.items():
@@ -81,7 +105,7 @@ def headroom_report(
         judged = {**val, "ego_status": features(val)}
         fitted = blind_planner_report(fit, judged, seeds, max_steps)
         report[f"{name}_plan_l2_avg"] = fitted["blind_plan_l2_avg"]
-    for name in ("lead", "lead_future"):
+    for name in ("lead", "lead_future", "agents"):
         report[f"{name}_vs_blind"] = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
     return report
 

@@ -32,6 +32,17 @@ def test_lead_is_the_nearest_agent_in_the_corridor_ahead():
     assert script.lead_features(empty).abs().sum() == 0
 
 
+def test_nearest_agents_are_sorted_by_distance_and_padded():
+    script = load_script("planning_headroom")
+    boxes = _boxes([(0.0, 30.0, 1.0), (3.0, -4.0, 2.0), (0.0, 1.0, 9.0)])
+    mask = torch.tensor([[True, True, False]])  # the nearest is padding
+    feats = script.nearest_agents_features({"gt_boxes": boxes, "agent_mask": mask}, k=4)
+    slots = feats.view(4, 5)
+    assert slots[0].tolist() == pytest.approx([3 / 60, -4 / 60, 0.0, 2.0, 1.0])
+    assert slots[1].tolist() == pytest.approx([0.0, 30 / 60, 0.0, 1.0, 1.0])
+    assert slots[2:].abs().sum() == 0  # the masked agent and the missing fourth slot
+
+
 def test_lead_future_is_that_agents_true_future_over_the_plan_horizon():
     script = load_script("planning_headroom")
     boxes = _boxes([(0.0, 10.0, 1.0), (0.0, 20.0, 1.0)])
@@ -58,6 +69,6 @@ def test_headroom_report_fits_every_planner_and_compares_with_blind():
         data["agent_fut_traj"] = torch.zeros(n, 3, 12, 2)
         data["agent_fut_mask"] = torch.ones(n, 3, 12)
     report = script.headroom_report(train, val, seeds=(0,), max_steps=600)
-    for name in ("lead", "lead_future"):
+    for name in ("lead", "lead_future", "agents"):
         expected = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
         assert report[f"{name}_vs_blind"] == pytest.approx(expected)
