@@ -92,19 +92,20 @@ def baselines_main(args: list[str]) -> dict[str, float]:
     parser.add_argument(
         "--blind-max-steps",
         type=int,
-        default=3000,
-        help="most Adam steps of the blind planner (the held-out curve picks up to this many)",
+        default=None,
+        help="most Adam steps of the blind planner (the held-out curve picks up to this many; "
+        "default 3000)",
     )
     ns = parser.parse_args(args)
-    if ns.blind_max_steps < 100:
-        parser.error(
-            f"--blind-max-steps must be >= 100 (one held-out evaluation), got {ns.blind_max_steps}"
-        )
 
     import json
 
     from datamodules.datamodule import NuScenesDataModule
-    from ma2t_pl.baselines import baseline_report
+    from ma2t_pl.baselines import BLIND_MAX_STEPS, baseline_report
+
+    max_steps = BLIND_MAX_STEPS if ns.blind_max_steps is None else ns.blind_max_steps
+    if max_steps < 100:
+        parser.error(f"--blind-max-steps must be >= 100 (one held-out evaluation), got {max_steps}")
 
     dm = NuScenesDataModule(
         dataroot=ns.dataroot,
@@ -116,7 +117,7 @@ def baselines_main(args: list[str]) -> dict[str, float]:
     )
     dm.prepare_data()
     dm.setup("fit")
-    report = baseline_report(dm.train_dataloader(), dm.val_dataloader(), ns.blind_max_steps)
+    report = baseline_report(dm.train_dataloader(), dm.val_dataloader(), max_steps)
     text = json.dumps(report, indent=2)
     print(text)
     if ns.out is not None:
