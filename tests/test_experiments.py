@@ -24,26 +24,49 @@ from ma2t_pl.experiments.tables import (
 PLAN = "plan_l2_at_avg"
 
 
-@pytest.fixture(scope="module")
-def tiny_out(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    """Every experiment once; one thread, because tiny tensors gain nothing from two and a
-    second thread fighting another process for a core slows every op down many times."""
-    out = tmp_path_factory.mktemp("experiments") / "tiny"
+# CI runs these experiments end to end; the others (main-table, ablations, transfer: about three
+# minutes more on 2 cores) run under ``pytest -m slow``.
+CI_EXPERIMENTS = ("quickstart", "dwaa", "corruptions")
+
+
+def _run_tiny(out: Path, names: tuple[str, ...]) -> None:
+    """Experiments on the tiny preset; one thread, because tiny tensors gain nothing from two
+    and a second thread fighting another process for a core slows every op down many times."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        main(["experiment", "all", "--preset", "tiny", "--out", str(out), "--no-progress"])
-        yield out
+        for name in names:
+            main(["experiment", name, "--preset", "tiny", "--out", str(out), "--no-progress"])
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def tiny_out(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    out = tmp_path_factory.mktemp("experiments") / "tiny"
+    _run_tiny(out, CI_EXPERIMENTS)
+    yield out
+
+
+@pytest.fixture(scope="module")
+def tiny_all_out(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    out = tmp_path_factory.mktemp("experiments-all") / "tiny"
+    _run_tiny(out, ("all",))
+    yield out
 
 
 def tables_of(out: Path, name: str) -> list[dict]:
     return json.loads((out / name / "tables.json").read_text())["tables"]
 
 
-@pytest.mark.parametrize("name", list(EXPERIMENTS))
-def test_every_experiment_writes_complete_planning_tables(tiny_out: Path, name: str):
+@pytest.mark.parametrize(
+    "name",
+    [n if n in CI_EXPERIMENTS else pytest.param(n, marks=pytest.mark.slow) for n in EXPERIMENTS],
+)
+def test_every_experiment_writes_complete_planning_tables(
+    request: pytest.FixtureRequest, name: str
+):
+    tiny_out = request.getfixturevalue("tiny_out" if name in CI_EXPERIMENTS else "tiny_all_out")
     assert (tiny_out / name / "tables.md").is_file()
     specs = get_experiment(name, get_preset("tiny")).tables
     tables = tables_of(tiny_out, name)
@@ -59,7 +82,9 @@ def test_every_experiment_writes_complete_planning_tables(tiny_out: Path, name: 
     assert all(f"### {s.title}" in markdown for s in specs)
 
 
-def test_main_table_has_the_papers_layout(tiny_out: Path):
+@pytest.mark.slow
+def test_main_table_has_the_papers_layout(tiny_all_out: Path):
+    tiny_out = tiny_all_out
     table = tables_of(tiny_out, "main-table")[0]
     assert table["title"].startswith("Table I (uniad_mini)")
     rows = list(table["values"])
@@ -93,7 +118,7 @@ def test_attacks_do_damage_in_the_tables(tiny_out: Path):
 def test_a_rerun_skips_every_finished_job(tiny_out: Path, capsys: pytest.CaptureFixture):
     stamps = {p: p.stat().st_mtime_ns for p in tiny_out.rglob("done.json")}
     capsys.readouterr()
-    main(["experiment", "main-table", "--preset", "tiny", "--out", str(tiny_out), "--no-progress"])
+    main(["experiment", "quickstart", "--preset", "tiny", "--out", str(tiny_out), "--no-progress"])
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("[")]
     assert lines and all(ln.endswith("done, skipped") for ln in lines)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
