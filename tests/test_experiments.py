@@ -84,8 +84,7 @@ def test_every_experiment_writes_complete_planning_tables(
 
 @pytest.mark.slow
 def test_main_table_has_the_papers_layout(tiny_all_out: Path):
-    tiny_out = tiny_all_out
-    table = tables_of(tiny_out, "main-table")[0]
+    table = tables_of(tiny_all_out, "main-table")[0]
     assert table["title"].startswith("Table I (uniad_mini)")
     rows = list(table["values"])
     assert rows == ["fgsm", "mifgsm", "pgd_l1", "pgd_l2", "pgd_linf", "autoattack", "clean"]
@@ -93,12 +92,12 @@ def test_main_table_has_the_papers_layout(tiny_all_out: Path):
         cells = table["values"][row]
         members = [cells[m]["mean"] for m in ("F-AT", "P1", "P2", "Pinf")]
         assert cells["AT AVG"]["mean"] == pytest.approx(statistics.fmean(members))
-    transfer = tables_of(tiny_out, "main-table")[2]
+    transfer = tables_of(tiny_all_out, "main-table")[2]
     assert list(transfer["values"]) == ["Vanilla", "Trad. AT (Pinf)", "vad_mini vanilla"]
     for _, method in BASELINES:  # each cell names the transferred attack that did most damage
         assert transfer["values"]["Vanilla"][method]["strongest"], method
-    assert (tiny_out / "main-table" / "report" / "plan_l2_violin.png").is_file()
-    assert (tiny_out / "eval" / "figure_uniad_mini_s0" / "sample.png").is_file()
+    assert (tiny_all_out / "main-table" / "report" / "plan_l2_violin.png").is_file()
+    assert (tiny_all_out / "eval" / "figure_uniad_mini_s0" / "sample.png").is_file()
 
 
 def test_attacks_do_damage_in_the_tables(tiny_out: Path):

@@ -36,6 +36,15 @@ def small_model(name: str, seed: int = 0, grid: BEVGrid = DEFAULT_BEV_GRID) -> E
     return build_model(name, grid=grid, dim=32, num_queries=16, bev_size=size)
 
 
+def small_model_without_plan_residual(name: str) -> EndToEndModel:
+    """``small_model(name)`` whose planning head outputs zero: its plans are the prior alone."""
+    model = small_model(name)
+    with torch.no_grad():
+        model.plan_head[-1].weight.zero_()
+        model.plan_head[-1].bias.zero_()
+    return model
+
+
 def check_common_outputs(out: dict, batch_size: int, queries: int) -> None:
     b, q = batch_size, queries
     expected = {

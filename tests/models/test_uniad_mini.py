@@ -19,6 +19,7 @@ from tests.models.model_checks import (
     check_losses_have_gradients,
     check_overfits_one_batch,
     small_model,
+    small_model_without_plan_residual,
 )
 
 
@@ -102,10 +103,7 @@ def test_kinematic_prior_accelerates_and_a_braking_ego_stops_without_reversing()
 
 
 def test_plan_is_the_kinematic_prior_plus_the_residual() -> None:
-    model = small_model("uniad_mini")
-    with torch.no_grad():
-        model.plan_head[-1].weight.zero_()
-        model.plan_head[-1].bias.zero_()
+    model = small_model_without_plan_residual("uniad_mini")
     batch = make_batch(2)
     out = model(batch).outputs
     torch.testing.assert_close(out["plan_traj"], kinematic_prior(batch["ego_status"], 6))

@@ -17,6 +17,7 @@ from tests.models.model_checks import (
     check_losses_have_gradients,
     check_overfits_one_batch,
     small_model,
+    small_model_without_plan_residual,
 )
 
 
@@ -48,10 +49,7 @@ def test_plan_traj_is_the_given_commands_trajectory(model: VADMini) -> None:
 
 
 def test_plans_are_the_kinematic_prior_plus_a_residual_per_command() -> None:
-    model = small_model("vad_mini")
-    with torch.no_grad():
-        model.plan_head[-1].weight.zero_()
-        model.plan_head[-1].bias.zero_()
+    model = small_model_without_plan_residual("vad_mini")
     batch = make_batch(2)
     per_command = model(batch).outputs["plan_trajs_per_command"]
     prior = kinematic_prior(batch["ego_status"], 6)
