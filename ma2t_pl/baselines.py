@@ -107,7 +107,11 @@ def fit_blind_planner(
 
     generator = torch.Generator().manual_seed(seed)
     status = train["ego_status"].float()
-    mean, std = status.mean(0), status.std(0).clamp_min(1e-6)
+    mean, std = status.mean(0), status.std(0)
+    # a feature constant over the training samples (a privileged input slot that is always
+    # filled) is only centred: dividing by its ~0 spread turns any other value at test time
+    # into millions of metres
+    std = torch.where(std > 1e-6, std, torch.ones_like(std))
     model = BlindPlanner(status.shape[1])
     for p in model.parameters():
         with torch.no_grad():

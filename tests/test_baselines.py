@@ -145,3 +145,20 @@ def test_baselines_command_refuses_too_few_blind_steps(capsys):
     with pytest.raises(SystemExit):
         main(["baselines", "--blind-max-steps=50"])
     assert "--blind-max-steps must be >= 100" in capsys.readouterr().err
+
+
+def test_a_feature_constant_in_training_is_centred_not_blown_up():
+    # the second input is always 1 in training (e.g. a privileged slot that is always filled);
+    # a val sample with 0 there must stay a modest input, not -1e6 after standardising
+    n = 10
+    status = torch.stack([torch.linspace(0, 9, n), torch.ones(n)], dim=1)
+    traj = status[:, :1, None].expand(n, 6, 2).clone()
+    data = {
+        "ego_status": status,
+        "command": torch.full((n,), 2),
+        "ego_fut_traj": traj,
+        "ego_fut_mask": torch.ones(n, 6),
+    }
+    model, _ = fit_blind_planner(data, steps=300, seed=0)
+    probe = {"ego_status": torch.tensor([[4.0, 0.0]]), "command": torch.tensor([2])}
+    assert model.plan(probe).abs().max() < 50.0
