@@ -1,0 +1,66 @@
+"""``scripts/planning_data_scaling.py``: the grey-image data and the simulator's inputs are right."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from datamodules.datamodule import NuScenesDataModule, collate_samples
+from ma2t_pl.baselines import PLAN_KEYS, gather
+from tests.conftest import SMALL_IMAGE_SIZE
+from tests.script_loading import load_script
+from tests.test_baselines import _planning_data
+
+script = load_script("planning_data_scaling")
+
+
+def test_simulator_features_are_the_egos_obstacle_and_route_limits():
+    feats = script.simulator_features(seed=0, index=3, samples=12)
+    assert feats.shape == (12, script.SIM_FEATURES)
+    gap, present, limits = feats[:, 0], feats[:, 2], feats[:, 3:]
+    assert set(np.unique(present)) <= {0.0, 1.0}
+    assert np.all(gap[present == 0] == 1.0)  # no obstacle: the capped gap
+    assert np.all((gap[present == 1] >= 0) & (gap[present == 1] < 1.0))
+    assert np.all((limits > 0) & (limits <= script.SPEED_CAP))
+    np.testing.assert_array_equal(feats, script.simulator_features(seed=0, index=3, samples=12))
+
+
+def test_grey_image_dataroot_has_the_rendered_ones_planning_targets(small_dataroot, tmp_path):
+    # the same seed and scenes as the rendered fixture, written without images
+    grey = script.write_annotation_dataroot(
+        tmp_path / "grey", 2, seed=7, workers=1, samples=4, version="v1.0-mini"
+    )
+    common = dict(version="v1.0-mini", val_scenes=1, num_workers=0, batch_size=8)
+    dm = NuScenesDataModule(
+        dataroot=str(grey), image_size=script.GREY_IMAGE_SIZE, cache_dir=str(tmp_path / "c"),
+        **common,
+    )  # fmt: skip
+    rendered = NuScenesDataModule(
+        dataroot=str(small_dataroot), image_size=SMALL_IMAGE_SIZE, cache_dir=str(tmp_path / "r"),
+        **common,
+    )  # fmt: skip
+    dm.setup("fit")
+    rendered.setup("fit")
+    ours = script.planning_samples(dm, train=True)
+    in_order = DataLoader(rendered.train_set, batch_size=8, collate_fn=collate_samples)
+    theirs = gather(in_order, PLAN_KEYS + ("gt_boxes", "agent_mask", "scene_index"))
+    for key in theirs:
+        torch.testing.assert_close(ours[key], theirs[key], msg=key)
+    assert ours["frame_index"].tolist() == [0, 1, 2, 3]
+
+
+def test_scaling_report_fits_each_size_on_its_first_scenes():
+    train, val = _planning_data(6), _planning_data(2, seed=1)
+    for data in (train, val):
+        n = len(data["command"])
+        data["gt_boxes"] = torch.zeros(n, 3, 9)
+        data["agent_mask"] = torch.ones(n, 3, dtype=torch.bool)
+        data["sim"] = torch.rand(n, script.SIM_FEATURES, generator=torch.Generator().manual_seed(n))
+    report = script.scaling_report(train, val, sizes=[3, 6], seeds=(0,), max_steps=300)
+    assert sorted(report) == [3, 6]
+    for row in report.values():
+        assert set(script.PLANNER_INPUTS) <= set(row)
+        assert row["route_vs_blind"] == pytest.approx(row["route"] / row["blind"] - 1)
+    assert report[3]["blind"] != report[6]["blind"]  # different training scenes
