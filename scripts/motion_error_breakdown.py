@@ -17,7 +17,12 @@ same class, centre within 2 m), over the val split, it prints the mean and media
 A forecast that is worse than the oracle only through ``centre_error`` needs a better detector;
 one whose ``velocity_error`` is of the order of the true speed cannot see motion (one frame).
 Every figure is also printed for the standing agents (true speed below 0.5 m/s), for which the
-oracle is exact, and the moving ones.
+oracle is exact, and the moving ones. A last table splits the centre error along the ray by the
+agent's distance and sets it beside what one pixel of the image is worth in depth there: a point
+on the ground at distance ``Z`` sits ``f h / Z`` pixels below the horizon of a camera at height
+``h`` with focal length ``f``, so one pixel row spans ``Z^2 / (f h)`` metres of depth (the front
+camera of ``datamodules.rig`` at the default image size); a detector much below that at some
+distance reads depth from sub-pixel cues.
 
     python scripts/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
         [--history 2]   # a model trained with history: 2 (and data.history: 2)
@@ -33,7 +38,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from datamodules.datamodule import NuScenesDataModule, collate_samples
-from datamodules.spec import KEYFRAME_HZ
+from datamodules.rig import camera_rig
+from datamodules.spec import DEFAULT_IMAGE_SIZE, KEYFRAME_HZ
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors
 from ma2t_pl.models import UniADMini, VADMini
@@ -41,6 +47,15 @@ from ma2t_pl.models.registry import parse_model_args
 
 MODELS = {"uniad_mini": UniADMini, "vad_mini": VADMini}
 STANDING_SPEED = 0.5  # m/s: agents below it count as standing
+DISTANCE_BINS = (0.0, 10.0, 20.0, 32.0)  # m from the lidar origin; the BEV grid ends at 32 m
+
+
+def depth_per_pixel_row(distance: torch.Tensor, image_size=DEFAULT_IMAGE_SIZE) -> torch.Tensor:
+    """Metres of ground depth one image row spans at ``distance`` for the front camera."""
+    front = next(c for c in camera_rig(tuple(image_size)) if c.channel == "CAM_FRONT")
+    assert front.intrinsic is not None
+    focal, height = float(front.intrinsic[1, 1]), front.translation[2]
+    return distance**2 / (focal * height)
 
 
 def breakdown(
@@ -94,6 +109,7 @@ def _matched_errors(out, batch, b: int, score_threshold: float) -> dict[str, tor
         "centre_error_across_ray": (error[:, 0] * ray[:, 1] - error[:, 1] * ray[:, 0]).abs(),
         "velocity_error": (truth[:, 7:9] - found[:, 7:9]).norm(dim=-1),
         "true_speed": truth[:, 7:9].norm(dim=-1),
+        "true_distance": truth[:, :2].norm(dim=-1),
     }
 
 
@@ -149,6 +165,23 @@ def main(argv: list[str] | None = None) -> None:
     for name, values in rows.items():
         cells = [_mean_median(values[m]) for m in groups.values()]
         print(f"{name:>26}  " + "  ".join(f"{c:>30}" for c in cells))
+    print(by_distance(rows))
+
+
+def by_distance(rows: dict[str, torch.Tensor]) -> str:
+    """The along-ray centre error per distance bin beside one pixel row's depth there."""
+    lines = [f"{'distance':>10} {'agents':>7} {'along ray (mean)':>17} {'1 px row depth':>15}"]
+    dist = rows["true_distance"]
+    for lo, hi in zip(DISTANCE_BINS[:-1], DISTANCE_BINS[1:], strict=True):
+        sel = (dist >= lo) & (dist < hi)
+        if not sel.any():
+            continue
+        along = rows["centre_error_along_ray"][sel].mean()
+        pixel = depth_per_pixel_row(dist[sel]).mean()
+        lines.append(
+            f"{f'{lo:.0f}-{hi:.0f} m':>10} {int(sel.sum()):>7} {along:>15.2f} m {pixel:>13.2f} m"
+        )
+    return "\n".join(lines)
 
 
 def _mean_median(values: torch.Tensor) -> str:

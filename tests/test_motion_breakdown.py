@@ -68,3 +68,19 @@ def test_the_script_runs_on_a_checkpoint_and_a_split(
     load_script("motion_error_breakdown").main(args)
     out = capsys.readouterr().out
     assert f"({split}):" in out and "velocity_error" in out
+
+
+def test_one_pixel_row_spans_distance_squared_over_focal_times_height():
+    script = load_script("motion_error_breakdown")
+    # default rig: front camera focal 1266 px at 1600 wide, scaled to 128 (101.28 px), 1.51 m up
+    depth = script.depth_per_pixel_row(torch.tensor([10.0, 20.0]))
+    assert depth.tolist() == pytest.approx([100 / (101.28 * 1.51), 400 / (101.28 * 1.51)])
+    # twice the image resolution halves it
+    finer = script.depth_per_pixel_row(torch.tensor([10.0]), image_size=(256, 144))
+    assert float(finer) == pytest.approx(float(depth[0]) / 2)
+    rows = {
+        "true_distance": torch.tensor([5.0, 15.0, 25.0]),
+        "centre_error_along_ray": torch.tensor([0.1, 0.2, 0.3]),
+    }
+    table = script.by_distance(rows).splitlines()
+    assert len(table) == 4 and table[2].split()[:4] == ["10-20", "m", "1", "0.20"]
