@@ -132,16 +132,26 @@ def fill_polygon(rings: list[np.ndarray], grid: BEVGrid) -> np.ndarray:
 
 
 def draw_polyline(points: np.ndarray, grid: BEVGrid) -> np.ndarray:
-    """bool [Hb, Wb]: cells the polyline passes through (sampled every quarter cell)."""
+    """bool [Hb, Wb]: cells the polyline passes through (sampled every quarter cell).
+
+    All segments are sampled in one array (``np.linspace``'s own values, per segment) rather
+    than segment by segment: the per-segment loop was 90 % of preprocessing a scene.
+    """
     out = np.zeros(grid.shape, dtype=bool)
-    step = grid.resolution / 4
-    for a, b in zip(points[:-1], points[1:], strict=True):
-        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1)
-        pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-        col = np.floor((pts[:, 0] - grid.x_min) / grid.resolution).astype(np.int64)
-        row = np.floor((pts[:, 1] - grid.y_min) / grid.resolution).astype(np.int64)
-        ok = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-        out[row[ok], col[ok]] = True
+    if len(points) < 2:
+        return out
+    a, delta = points[:-1], points[1:] - points[:-1]
+    n = np.maximum(2, np.ceil(np.linalg.norm(delta, axis=1) / (grid.resolution / 4)) + 1)
+    n = n.astype(np.int64)
+    segment = np.repeat(np.arange(len(a)), n)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)  # index within its segment
+    t = k * np.repeat(1.0 / (n - 1), n)
+    t[k == np.repeat(n - 1, n)] = 1.0  # as linspace, the endpoint exactly
+    pts = a[segment] + t[:, None] * delta[segment]
+    col = np.floor((pts[:, 0] - grid.x_min) / grid.resolution).astype(np.int64)
+    row = np.floor((pts[:, 1] - grid.y_min) / grid.resolution).astype(np.int64)
+    ok = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
+    out[row[ok], col[ok]] = True
     return out
 
 

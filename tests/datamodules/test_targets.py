@@ -127,6 +127,16 @@ def test_map_masks_and_vectors(tables, dataroot):
     np.testing.assert_allclose(crossing_vec[-1], [5.0, 32.0], atol=1e-4)
 
 
+def test_polyline_marks_every_cell_it_crosses_and_nothing_for_a_single_point():
+    # a diagonal from (0.2, 0.2) to (2.8, 0.7) and on up to (2.8, 2.6), in 1 m cells
+    cells = map_raster.draw_polyline(np.array([[0.2, 0.2], [2.8, 0.7], [2.8, 2.6]]), GRID)
+    rows, cols = np.nonzero(cells)
+    marked = sorted(zip((rows - 32).tolist(), (cols - 32).tolist(), strict=True))
+    assert marked == [(0, 0), (0, 1), (0, 2), (1, 2), (2, 2)]  # (y, x) cell corners
+    assert not map_raster.draw_polyline(np.array([[0.5, 0.5]]), GRID).any()
+    assert not map_raster.draw_polyline(np.array([[40.0, 0.0], [50.0, 0.0]]), GRID).any()
+
+
 def test_box_velocity_matches_devkit_rule():
     p = lambda x: np.array([x, 0.0, 0.0])  # noqa: E731
     np.testing.assert_allclose(
