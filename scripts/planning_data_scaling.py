@@ -143,9 +143,11 @@ def scaling_report(
     sizes: list[int],
     seeds: tuple[int, ...] = (0, 1),
     max_steps: int = BLIND_MAX_STEPS,
+    on_size: Callable[[int, dict[str, float]], None] | None = None,
 ) -> dict[int, dict[str, float]]:
     """Per training size ``n`` (the ``n`` lowest scene indices of ``train``), each planner's val
-    planning L2 avg (mean over ``seeds``) and, as ``<name>_vs_blind``, its gain over blind."""
+    planning L2 avg (mean over ``seeds``) and, as ``<name>_vs_blind``, its gain over blind;
+    ``on_size(n, row)`` is called as each size is done (the largest takes the longest)."""
     order = train["scene_index"].unique(sorted=True)
     report: dict[int, dict[str, float]] = {}
     for n in sizes:
@@ -160,6 +162,8 @@ def scaling_report(
             if name != "blind":
                 row[f"{name}_vs_blind"] = row[name] / row["blind"] - 1
         report[n] = row
+        if on_size is not None:
+            on_size(n, row)
     return report
 
 
@@ -194,7 +198,11 @@ def main(argv: list[str] | None = None) -> dict[int, dict[str, float]]:
         train, val = planning_samples(dm, train=True), planning_samples(dm, train=False)
     for data in (train, val):
         add_simulator_features(data, args.seed, args.workers)
-    report = scaling_report(train, val, sizes, tuple(range(args.seeds)), args.max_steps)
+
+    def show(n: int, row: dict[str, float]) -> None:
+        print(f"{n} training scenes: {json.dumps(row)}", flush=True)
+
+    report = scaling_report(train, val, sizes, tuple(range(args.seeds)), args.max_steps, show)
     print(json.dumps(report, indent=2))
     return report
 

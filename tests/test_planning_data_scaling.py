@@ -58,8 +58,11 @@ def test_scaling_report_fits_each_size_on_its_first_scenes():
         data["gt_boxes"] = torch.zeros(n, 3, 9)
         data["agent_mask"] = torch.ones(n, 3, dtype=torch.bool)
         data["sim"] = torch.rand(n, script.SIM_FEATURES, generator=torch.Generator().manual_seed(n))
-    report = script.scaling_report(train, val, sizes=[3, 6], seeds=(0,), max_steps=100)
-    assert sorted(report) == [3, 6]
+    done = []
+    report = script.scaling_report(
+        train, val, sizes=[3, 6], seeds=(0,), max_steps=100, on_size=lambda n, r: done.append(n)
+    )
+    assert sorted(report) == done == [3, 6]
     for row in report.values():
         assert set(script.PLANNER_INPUTS) <= set(row)
         assert row["route_vs_blind"] == pytest.approx(row["route"] / row["blind"] - 1)
