@@ -39,13 +39,13 @@ from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from planning_headroom import lead_features, nearest_agents_features  # noqa: E402
+from planning_headroom import PRIVILEGED_INPUTS, fit_planners  # noqa: E402
 
 from datamodules.datamodule import NuScenesDataModule  # noqa: E402
 from datamodules.nuscenes_writer import write_dataroot  # noqa: E402
 from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE  # noqa: E402
 from datamodules.world import SIM_HZ, build_scene, generate_scene  # noqa: E402
-from ma2t_pl.baselines import BLIND_MAX_STEPS, PLAN_KEYS, blind_planner_report  # noqa: E402
+from ma2t_pl.baselines import BLIND_MAX_STEPS, PLAN_KEYS  # noqa: E402
 
 GREY_IMAGE_SIZE = (16, 9)  # the planners never look at the images
 ROUTE_LOOKAHEAD = (0.0, 10.0, 20.0, 30.0)  # metres ahead on the ego's route
@@ -128,9 +128,7 @@ def add_simulator_features(
 
 
 PLANNER_INPUTS: dict[str, Callable[[Mapping[str, Tensor]], Tensor]] = {
-    "blind": lambda d: d["ego_status"],
-    "lead": lambda d: torch.cat([d["ego_status"], lead_features(d)], dim=1),
-    "agents": lambda d: torch.cat([d["ego_status"], nearest_agents_features(d)], dim=1),
+    **{k: v for k, v in PRIVILEGED_INPUTS.items() if k != "lead_future"},  # no futures kept
     "route": lambda d: torch.cat([d["ego_status"], d["sim"][:, 3:]], dim=1),
     "blocker": lambda d: torch.cat([d["ego_status"], d["sim"][:, :3]], dim=1),
     "blocker_route": lambda d: torch.cat([d["ego_status"], d["sim"]], dim=1),
@@ -153,11 +151,7 @@ def scaling_report(
     for n in sizes:
         keep = torch.isin(train["scene_index"], order[:n])
         subset = {k: v[keep] for k, v in train.items()}
-        row: dict[str, float] = {}
-        for name, features in PLANNER_INPUTS.items():
-            fit = {**subset, "ego_status": features(subset)}
-            judged = {**val, "ego_status": features(val)}
-            row[name] = blind_planner_report(fit, judged, seeds, max_steps)["blind_plan_l2_avg"]
+        row = fit_planners(subset, val, PLANNER_INPUTS, seeds, max_steps)
         for name in PLANNER_INPUTS:
             if name != "blind":
                 row[f"{name}_vs_blind"] = row[name] / row["blind"] - 1

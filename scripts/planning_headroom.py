@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import torch
 from torch import Tensor
@@ -84,6 +84,33 @@ def lead_future_features(data: Mapping[str, Tensor]) -> Tensor:
     return torch.cat([future.flatten(1), mask], dim=1)
 
 
+PRIVILEGED_INPUTS: dict[str, Callable[[Mapping[str, Tensor]], Tensor]] = {
+    "blind": lambda d: d["ego_status"],
+    "lead": lambda d: torch.cat([d["ego_status"], lead_features(d)], dim=1),
+    "lead_future": lambda d: torch.cat(
+        [d["ego_status"], lead_features(d), lead_future_features(d)], dim=1
+    ),
+    "agents": lambda d: torch.cat([d["ego_status"], nearest_agents_features(d)], dim=1),
+}
+
+
+def fit_planners(
+    train: Mapping[str, Tensor],
+    val: Mapping[str, Tensor],
+    inputs: Mapping[str, Callable[[Mapping[str, Tensor]], Tensor]],
+    seeds: tuple[int, ...] = BLIND_SEEDS,
+    max_steps: int = BLIND_MAX_STEPS,
+) -> dict[str, float]:
+    """Val planning L2 avg (mean over ``seeds``) of the blind protocol fitted on each of
+    ``inputs`` (name -> the features standing in for ``ego_status``)."""
+    report: dict[str, float] = {}
+    for name, features in inputs.items():
+        fit = {**train, "ego_status": features(train)}
+        judged = {**val, "ego_status": features(val)}
+        report[name] = blind_planner_report(fit, judged, seeds, max_steps)["blind_plan_l2_avg"]
+    return report
+
+
 def headroom_report(
     train: Mapping[str, Tensor],
     val: Mapping[str, Tensor],
@@ -91,20 +118,8 @@ def headroom_report(
     max_steps: int = BLIND_MAX_STEPS,
 ) -> dict[str, float]:
     """Val planning L2 avg of each privileged planner (mean over ``seeds``) and its gain."""
-    inputs = {
-        "blind": lambda d: d["ego_status"],
-        "lead": lambda d: torch.cat([d["ego_status"], lead_features(d)], dim=1),
-        "lead_future": lambda d: torch.cat(
-            [d["ego_status"], lead_features(d), lead_future_features(d)], dim=1
-        ),
-        "agents": lambda d: torch.cat([d["ego_status"], nearest_agents_features(d)], dim=1),
-    }
-    report: dict[str, float] = {}
-    for name, features in inputs.items():
-        fit = {**train, "ego_status": features(train)}
-        judged = {**val, "ego_status": features(val)}
-        fitted = blind_planner_report(fit, judged, seeds, max_steps)
-        report[f"{name}_plan_l2_avg"] = fitted["blind_plan_l2_avg"]
+    fitted = fit_planners(train, val, PRIVILEGED_INPUTS, seeds, max_steps)
+    report = {f"{name}_plan_l2_avg": value for name, value in fitted.items()}
     for name in ("lead", "lead_future", "agents"):
         report[f"{name}_vs_blind"] = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
     return report
