@@ -20,6 +20,31 @@ VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
 LOOKAHEAD_POINTS = 24
 LATERAL_ACCEL = 2.2  # m/s^2 allowed in curves
 COMFORT_DECEL = 1.6
+# Intelligent Driver Model (Treiber, Hennecke, Helbing 2000) of every vehicle, the ego included
+IDM_MAX_ACCEL = 1.6  # m/s^2
+IDM_COMFORT_BRAKE = 2.5  # m/s^2
+IDM_MIN_GAP = 2.0  # m
+IDM_HEADWAY = 1.3  # s
+MAX_BRAKE = 8.0  # m/s^2
+
+
+def idm_acceleration(
+    speed: np.ndarray, desired_speed: np.ndarray, gap: np.ndarray, lead_speed: np.ndarray
+) -> np.ndarray:
+    """The IDM's acceleration towards ``desired_speed`` behind an obstacle ``gap`` metres ahead
+    moving at ``lead_speed`` (``gap`` inf: a free road); one place, so that planners written
+    against this world (``scripts/ego_predictability.py``) drive by the very same rule."""
+    v = speed
+    s_star = (
+        IDM_MIN_GAP
+        + v * IDM_HEADWAY
+        + v * (v - lead_speed) / (2 * np.sqrt(IDM_MAX_ACCEL * IDM_COMFORT_BRAKE))
+    )
+    interaction = np.where(
+        np.isfinite(gap), (np.maximum(s_star, IDM_MIN_GAP) / np.maximum(gap, 0.1)) ** 2, 0
+    )
+    acc = IDM_MAX_ACCEL * (1 - (v / desired_speed) ** 4 - interaction)
+    return np.clip(acc, -MAX_BRAKE, IDM_MAX_ACCEL)
 
 
 @dataclass
@@ -153,13 +178,7 @@ class Simulation:
                     factor[n] = f
         v_des = np.maximum(np.minimum(self.v0[veh] * factor, vlim), 0.05)
         v = self.v[veh]
-        a_max, b, s0, headway = 1.6, 2.5, 2.0, 1.3
-        s_star = s0 + v * headway + v * (v - lead_v) / (2 * np.sqrt(a_max * b))
-        interaction = np.where(
-            np.isfinite(gap), (np.maximum(s_star, s0) / np.maximum(gap, 0.1)) ** 2, 0
-        )
-        acc = a_max * (1 - (v / v_des) ** 4 - interaction)
-        acc = np.clip(acc, -8.0, a_max)
+        acc = idm_acceleration(v, v_des, gap, lead_v)
         new_v = np.maximum(v + acc * dt, 0.0)
         self.s[veh] += (v + new_v) / 2 * dt
         self.v[veh] = new_v
