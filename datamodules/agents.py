@@ -26,6 +26,12 @@ IDM_COMFORT_BRAKE = 2.5  # m/s^2
 IDM_MIN_GAP = 2.0  # m
 IDM_HEADWAY = 1.3  # s
 MAX_BRAKE = 8.0  # m/s^2
+# a vehicle's corridor: its path from its centre to front + base + per_speed * v metres ahead,
+# as wide as the vehicle plus the margin; a box reaching in with a gap above -OVERLAP blocks it
+CORRIDOR_BASE = 8.0  # m
+CORRIDOR_PER_SPEED = 3.0  # s
+CORRIDOR_MARGIN = 0.35  # m either side
+CORRIDOR_OVERLAP = 3.0  # m
 
 
 def idm_acceleration(
@@ -134,7 +140,7 @@ class Simulation:
         along the vehicle's path and its actor index (inf / 0 / -1 when the corridor is clear)."""
         veh = self.vehicles
         rows = self.path_index[veh]
-        reach = self.front[veh] + 8.0 + 3.0 * self.v[veh]
+        reach = self.front[veh] + CORRIDOR_BASE + CORRIDOR_PER_SPEED * self.v[veh]
         d = np.linspace(0.0, 1.0, LOOKAHEAD_POINTS)[None, :] * reach[:, None]  # [V, K]
         q_xy, q_h, _ = self._lookup(rows[:, None], self.s[veh][:, None] + d)
         # candidate pairs: actors close enough to reach the corridor at all
@@ -152,13 +158,13 @@ class Simulation:
         w, length = self.size[j, 0][:, None], self.size[j, 1][:, None]
         lat_ext = np.abs(length / 2 * np.sin(dpsi)) + np.abs(w / 2 * np.cos(dpsi))
         lon_ext = np.abs(length / 2 * np.cos(dpsi)) + np.abs(w / 2 * np.sin(dpsi))
-        hit = dist < self.size[veh[vi], 0][:, None] / 2 + 0.35 + lat_ext
+        hit = dist < self.size[veh[vi], 0][:, None] / 2 + CORRIDOR_MARGIN + lat_ext
         gap = d[vi] - self.front[veh[vi]][:, None] - lon_ext
         crossing_ok = (self.rank[j] > self.rank[veh[vi]])[:, None] | (
             (st.speed[j][:, None] > 1.0) & (gap < 8.0)
         )
         eligible = (self.kind[j] != VEHICLE)[:, None] | (np.cos(dpsi) > 0.7) | crossing_ok
-        pair_gap = np.where(hit & eligible & (gap > -3.0), gap, np.inf).min(axis=1)
+        pair_gap = np.where(hit & eligible & (gap > -CORRIDOR_OVERLAP), gap, np.inf).min(axis=1)
         np.minimum.at(best, vi, pair_gap)
         lead = np.isfinite(pair_gap) & (pair_gap == best[vi])
         along = np.cos(st.yaw[j[lead]] - st.yaw[veh[vi[lead]]])
