@@ -12,11 +12,13 @@ the waypoints:
 
 * ``arc``: the arc of the ego's current yaw rate (what the ego status alone says);
 * ``true_path``: the ego's true future path (privileged: it is the target's geometry), so that
-  what is left is the speed profile alone.
+  what is left is the speed profile alone;
+* ``blind_path``: the path of the blind planner's own plan (fitted here by its protocol, mean
+  of two seeds), re-timed by the rule: what the rule adds to a learned planner's geometry.
 
 Besides them, ``kinematic``: the constant-acceleration, constant-yaw-rate rollout the models'
-planners start from (``layers.kinematic_prior``). Planning L2 "at step" (UniAD), val split;
-compare with the blind planner of ``ma2t baselines`` on the same split::
+planners start from (``layers.kinematic_prior``), and ``blind`` itself. Planning L2 "at step"
+(UniAD), val split::
 
     python scripts/car_following_planner.py [--dataroot DIR --version v1.0-mini] [--val-scenes 8]
 """
@@ -48,7 +50,13 @@ from datamodules.datamodule import NuScenesDataModule  # noqa: E402
 from datamodules.rig import LIDAR_TRANSLATION  # noqa: E402
 from datamodules.spec import EGO_LENGTH, EGO_WIDTH, KEYFRAME_HZ, PLAN_STEPS  # noqa: E402
 from datamodules.world import EGO_REAR_AXLE, SIM_HZ  # noqa: E402
-from ma2t_pl.baselines import PLAN_KEYS, gather, plan_l2_at_steps  # noqa: E402
+from ma2t_pl.baselines import (  # noqa: E402
+    PLAN_KEYS,
+    fit_blind_planner,
+    gather,
+    plan_l2_at_steps,
+    select_blind_steps,
+)
 from ma2t_pl.models.layers import kinematic_prior  # noqa: E402
 
 PATH_SPACING = 0.5  # m between resampled path points
@@ -85,8 +93,9 @@ def arc_path(speed: float, yaw_rate: float, length: float = PATH_EXTENSION) -> n
     return np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
 
 
-def true_path(trajectory: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The ego's true future path from the origin; straight ahead when it does not move."""
+def waypoint_path(trajectory: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """A plan's (or the target's) waypoints as a path from the origin; straight ahead when it
+    goes nowhere (under 1 m)."""
     points = np.vstack([[0.0, 0.0], trajectory[mask > 0]])
     if np.linalg.norm(points[-1]) < 1.0:
         return np.array([[0.0, 0.0], [0.0, 1.0]])
@@ -144,35 +153,59 @@ def follow(
     return np.array(out)
 
 
-def car_following_plans(data: Mapping[str, Tensor], path_kind: str) -> Tensor:
-    """``[N, PLAN_STEPS, 2]``: the rule's plan for each sample, along ``arc`` or ``true_path``."""
-    if path_kind not in ("arc", "true_path"):
-        raise ValueError(f"path_kind must be 'arc' or 'true_path', got {path_kind!r}")
+PATH_KINDS = ("arc", "true_path", "planned")
+
+
+def car_following_plans(
+    data: Mapping[str, Tensor], path_kind: str, planned: Tensor | None = None
+) -> Tensor:
+    """``[N, PLAN_STEPS, 2]``: the rule's plan for each sample, along the ``arc`` of its yaw
+    rate, its ``true_path`` or the path of ``planned`` (``[N, PLAN_STEPS, 2]``, a planner's)."""
+    if path_kind not in PATH_KINDS:
+        raise ValueError(f"path_kind must be one of {PATH_KINDS}, got {path_kind!r}")
+    if (path_kind == "planned") != (planned is not None):
+        raise ValueError("planned waypoints go with path_kind='planned' and only with it")
     status = data["ego_status"].double().numpy()
     boxes = data["gt_boxes"].double().numpy()
     present = data["agent_mask"].bool().numpy()
     traj, mask = data["ego_fut_traj"].double().numpy(), data["ego_fut_mask"].numpy()
+    if planned is not None:
+        traj, mask = planned.detach().double().numpy(), np.ones(traj.shape[:2])
     plans = []
     for n in range(len(status)):
         speed, accel, _, yaw_rate = status[n]
-        polyline = arc_path(speed, yaw_rate) if path_kind == "arc" else true_path(traj[n], mask[n])
+        if path_kind == "arc":
+            polyline = arc_path(speed, yaw_rate)
+        else:
+            polyline = waypoint_path(traj[n], mask[n])
         path = resample(polyline)
         gap, lead_speed = corridor_obstacle(path, boxes[n][present[n]], speed)
         plans.append(follow(path, speed, accel, gap, lead_speed))
     return torch.from_numpy(np.stack(plans)).to(data["ego_fut_traj"].dtype)
 
 
-def report(val: Mapping[str, Tensor]) -> dict[str, float]:
-    """Planning L2 at 1 / 2 / 3 s and their mean of each planner."""
+def report(
+    train: Mapping[str, Tensor], val: Mapping[str, Tensor], seeds: tuple[int, ...] = (0, 1)
+) -> dict[str, float]:
+    """Planning L2 at 1 / 2 / 3 s and their mean of each planner (blind and blind_path: the
+    mean over ``seeds`` of the blind protocol)."""
     target, mask = val["ego_fut_traj"], val["ego_fut_mask"]
     plans = {
-        "kinematic": kinematic_prior(val["ego_status"], PLAN_STEPS),
-        "car_following_arc": car_following_plans(val, "arc"),
-        "car_following_true_path": car_following_plans(val, "true_path"),
+        "kinematic": [kinematic_prior(val["ego_status"], PLAN_STEPS)],
+        "car_following_arc": [car_following_plans(val, "arc")],
+        "car_following_true_path": [car_following_plans(val, "true_path")],
+        "blind": [],
+        "car_following_blind_path": [],
     }
+    for seed in seeds:
+        model, _ = fit_blind_planner(train, select_blind_steps(train, seed), seed)
+        blind = model.plan(val).detach()
+        plans["blind"].append(blind)
+        plans["car_following_blind_path"].append(car_following_plans(val, "planned", blind))
     out: dict[str, float] = {}
-    for name, plan in plans.items():
-        out.update({f"{name}_{k}": v for k, v in plan_l2_at_steps(plan, target, mask).items()})
+    for name, runs in plans.items():
+        scores = [plan_l2_at_steps(plan, target, mask) for plan in runs]
+        out.update({f"{name}_{k}": float(np.mean([r[k] for r in scores])) for k in scores[0]})
     return out
 
 
@@ -187,8 +220,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         num_workers=0, batch_size=32,
     )  # fmt: skip
     dm.prepare_data()
-    dm.setup("validate")
-    result = report(gather(dm.val_dataloader(), PLAN_KEYS + BOX_KEYS))
+    dm.setup("fit")
+    train = gather(dm.train_dataloader(), PLAN_KEYS + ("scene_index",))
+    result = report(train, gather(dm.val_dataloader(), PLAN_KEYS + BOX_KEYS))
     print(json.dumps(result, indent=2))
     return result
 

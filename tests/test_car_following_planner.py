@@ -76,5 +76,9 @@ def test_plans_come_for_every_sample_and_a_wrong_path_kind_is_named():
     for kind in ("arc", "true_path"):
         plans = script.car_following_plans(data, kind)
         assert plans.shape == (n, PLAN_STEPS, 2) and torch.isfinite(plans).all()
+    along_target = script.car_following_plans(data, "planned", data["ego_fut_traj"])
+    assert torch.equal(along_target, script.car_following_plans(data, "true_path"))
     with pytest.raises(ValueError, match="path_kind"):
         script.car_following_plans(data, "route")
+    with pytest.raises(ValueError, match="planned"):
+        script.car_following_plans(data, "arc", data["ego_fut_traj"])
