@@ -47,7 +47,8 @@ from ma2t_pl.models.registry import parse_model_args
 
 MODELS = {"uniad_mini": UniADMini, "vad_mini": VADMini}
 STANDING_SPEED = 0.5  # m/s: agents below it count as standing
-DISTANCE_BINS = (0.0, 10.0, 20.0, 32.0)  # m from the lidar origin; the BEV grid ends at 32 m
+# m from the lidar origin: the BEV grid's sides are 32 m away, its corners 45.3 m
+DISTANCE_BINS = (0.0, 10.0, 20.0, 32.0, 46.0)
 
 
 def depth_per_pixel_row(distance: torch.Tensor, image_size=DEFAULT_IMAGE_SIZE) -> torch.Tensor:

@@ -79,8 +79,9 @@ def test_one_pixel_row_spans_distance_squared_over_focal_times_height():
     finer = script.depth_per_pixel_row(torch.tensor([10.0]), image_size=(256, 144))
     assert float(finer) == pytest.approx(float(depth[0]) / 2)
     rows = {
-        "true_distance": torch.tensor([5.0, 15.0, 25.0]),
-        "centre_error_along_ray": torch.tensor([0.1, 0.2, 0.3]),
+        "true_distance": torch.tensor([5.0, 15.0, 25.0, 44.0]),  # the last near a grid corner
+        "centre_error_along_ray": torch.tensor([0.1, 0.2, 0.3, 0.4]),
     }
     table = script.by_distance(rows).splitlines()
-    assert len(table) == 4 and table[2].split()[:4] == ["10-20", "m", "1", "0.20"]
+    assert len(table) == 5 and table[2].split()[:4] == ["10-20", "m", "1", "0.20"]
+    assert table[4].split()[:4] == ["32-46", "m", "1", "0.40"]  # every agent falls in a bin
