@@ -159,47 +159,33 @@ def clip_polyline(points: np.ndarray, grid: BEVGrid) -> list[np.ndarray]:
     """Pieces of a polyline inside the grid range (Liang-Barsky on each segment).
 
     A closed ring that leaves and re-enters the range yields its pieces with the one through the
-    ring's first point joined across the seam.
+    ring's first point joined across the seam. Clipping and joining run on all segments at once
+    (a per-segment Python loop was most of the map preprocessing).
     """
+    a, d = points[:-1], np.diff(points, axis=0)  # [S, 2]
     lo = np.array([grid.x_min, grid.y_min])
     hi = np.array([grid.x_max, grid.y_max])
-    pieces: list[list[np.ndarray]] = []
-    current: list[np.ndarray] = []
-    for a, b in zip(points[:-1], points[1:], strict=True):
-        d = b - a
-        t0, t1 = 0.0, 1.0
-        for p, q in (
-            (-d[0], a[0] - lo[0]),
-            (d[0], hi[0] - a[0]),
-            (-d[1], a[1] - lo[1]),
-            (d[1], hi[1] - a[1]),
-        ):
-            if p == 0:
-                if q < 0:
-                    t0, t1 = 1.0, 0.0
-            elif p < 0:
-                t0 = max(t0, q / p)
-            else:
-                t1 = min(t1, q / p)
-        if t0 > t1:
-            if current:
-                pieces.append(current)
-                current = []
-            continue
-        start, end = a + t0 * d, a + t1 * d
-        if not current:
-            current = [start]
-        current.append(end)
-        if t1 < 1.0:
-            pieces.append(current)
-            current = []
-    if current:
-        pieces.append(current)
+    p = np.concatenate([-d, d], axis=1)  # [S, 4]: (-dx, -dy, dx, dy)
+    q = np.concatenate([a - lo, hi - a], axis=1)
+    ratio = np.divide(q, p, out=np.zeros_like(q), where=p != 0)
+    t0 = np.max(np.where(p < 0, ratio, 0.0), axis=1, initial=0.0)
+    t1 = np.min(np.where(p > 0, ratio, 1.0), axis=1, initial=1.0)
+    outside = ((p == 0) & (q < 0)).any(axis=1) | (t0 > t1)  # parallel to an edge, beyond it
+    starts, ends = a + t0[:, None] * d, a + t1[:, None] * d
+    inside = ~outside
+    # segment k runs on into k + 1 when both are inside and k does not leave the range
+    runs_on = inside[:-1] & (t1[:-1] >= 1.0) & inside[1:]
+    first = inside & ~np.concatenate([[False], runs_on])
+    last = inside & ~np.concatenate([runs_on, [False]])
+    pieces = [
+        np.vstack([starts[i : i + 1], ends[i : j + 1]])
+        for i, j in zip(np.flatnonzero(first), np.flatnonzero(last), strict=True)
+    ]
     closed = len(points) > 2 and np.allclose(points[0], points[-1])
     seam = closed and len(pieces) > 1 and np.allclose(pieces[-1][-1], points[-1])
     if seam and np.allclose(pieces[0][0], points[0]):
-        pieces[0] = pieces.pop()[:-1] + pieces[0]  # a ring's last piece runs on into its first
-    return [np.array(p) for p in pieces if len(p) >= 2]
+        pieces[0] = np.vstack([pieces.pop()[:-1], pieces[0]])  # a ring's last piece runs on
+    return pieces
 
 
 def resample(points: np.ndarray, n: int = MAP_VECTOR_POINTS) -> np.ndarray:

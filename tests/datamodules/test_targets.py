@@ -137,6 +137,22 @@ def test_polyline_marks_every_cell_it_crosses_and_nothing_for_a_single_point():
     assert not map_raster.draw_polyline(np.array([[40.0, 0.0], [50.0, 0.0]]), GRID).any()
 
 
+def test_clipping_keeps_the_pieces_inside_the_grid_and_joins_a_ring_across_its_seam():
+    def clipped(points):
+        return [p.tolist() for p in map_raster.clip_polyline(np.array(points, float), GRID)]
+
+    # the grid is [-32, 32] m square: out, in, out again, back in
+    line = [[-40.0, 0.0], [0.0, 0.0], [0.0, 40.0], [10.0, 40.0], [10.0, 0.0]]
+    assert clipped(line) == [[[-32.0, 0.0], [0.0, 0.0], [0.0, 32.0]], [[10.0, 32.0], [10.0, 0.0]]]
+    assert clipped([[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]]) == [[[0.0, 0.0], [1.0, 1.0], [2.0, 0.0]]]
+    assert clipped([[40.0, -5.0], [40.0, 5.0]]) == []  # parallel to an edge, beyond it
+    assert clipped([[32.0, -5.0], [32.0, 5.0]]) == [[[32.0, -5.0], [32.0, 5.0]]]  # on it
+    # a ring starting inside that leaves through the top: one piece, joined at its first point
+    ring = [[0.0, 20.0], [5.0, 40.0], [-5.0, 40.0], [0.0, 20.0]]
+    (piece,) = map_raster.clip_polyline(np.array(ring), GRID)
+    np.testing.assert_allclose(piece, [[-3.0, 32.0], [0.0, 20.0], [3.0, 32.0]])
+
+
 def test_box_velocity_matches_devkit_rule():
     p = lambda x: np.array([x, 0.0, 0.0])  # noqa: E731
     np.testing.assert_allclose(
