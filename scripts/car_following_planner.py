@@ -16,6 +16,10 @@ the waypoints:
 * ``blind_path``: the path of the blind planner's own plan (fitted here by its protocol, mean
   of two seeds), re-timed by the rule: what the rule adds to a learned planner's geometry.
 
+And the converse, ``blind_speed_true_path``: the distances the blind plan covers, placed along
+the true path: the blind planner's error without its lateral part, i.e. what knowing the path
+exactly (from the map, say) would be worth to it.
+
 Besides them, ``kinematic``: the constant-acceleration, constant-yaw-rate rollout the models'
 planners start from (``layers.kinematic_prior``), and ``blind`` itself. Planning L2 "at step"
 (UniAD), val split::
@@ -184,6 +188,19 @@ def car_following_plans(
     return torch.from_numpy(np.stack(plans)).to(data["ego_fut_traj"].dtype)
 
 
+def along_true_path(plans: Tensor, data: Mapping[str, Tensor]) -> Tensor:
+    """``plans`` ``[N, PLAN_STEPS, 2]`` moved onto each sample's true path: every waypoint at the
+    arc length the plan has covered by then (its geometry dropped, its speed profile kept)."""
+    traj, mask = data["ego_fut_traj"].double().numpy(), data["ego_fut_mask"].numpy()
+    points = plans.detach().double().numpy()
+    out = []
+    for n in range(len(points)):
+        s, xy, _ = resample(waypoint_path(traj[n], mask[n]))
+        covered = np.cumsum(np.linalg.norm(np.diff(points[n], axis=0, prepend=0.0), axis=1))
+        out.append(np.stack([np.interp(covered, s, xy[:, 0]), np.interp(covered, s, xy[:, 1])], 1))
+    return torch.from_numpy(np.stack(out)).to(plans.dtype)
+
+
 def report(
     train: Mapping[str, Tensor], val: Mapping[str, Tensor], seeds: tuple[int, ...] = (0, 1)
 ) -> dict[str, float]:
@@ -196,12 +213,14 @@ def report(
         "car_following_true_path": [car_following_plans(val, "true_path")],
         "blind": [],
         "car_following_blind_path": [],
+        "blind_speed_true_path": [],
     }
     for seed in seeds:
         model, _ = fit_blind_planner(train, select_blind_steps(train, seed), seed)
         blind = model.plan(val).detach()
         plans["blind"].append(blind)
         plans["car_following_blind_path"].append(car_following_plans(val, "planned", blind))
+        plans["blind_speed_true_path"].append(along_true_path(blind, val))
     out: dict[str, float] = {}
     for name, runs in plans.items():
         scores = [plan_l2_at_steps(plan, target, mask) for plan in runs]

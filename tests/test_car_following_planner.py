@@ -82,3 +82,17 @@ def test_plans_come_for_every_sample_and_a_wrong_path_kind_is_named():
         script.car_following_plans(data, "route")
     with pytest.raises(ValueError, match="planned"):
         script.car_following_plans(data, "arc", data["ego_fut_traj"])
+
+
+def test_a_plan_moved_onto_the_true_path_keeps_its_distances_and_loses_its_geometry():
+    script = load_script("car_following_planner")
+    target = torch.tensor(
+        [[[0.0, 2.0], [0.0, 4.0], [1.0, 5.0], [2.0, 5.0], [3.0, 5.0], [4.0, 5.0]]]
+    )
+    data = {"ego_fut_traj": target, "ego_fut_mask": torch.ones(1, PLAN_STEPS)}
+    straight = torch.stack([torch.zeros(PLAN_STEPS), torch.arange(1.0, 7.0)], dim=1)[None]
+    moved = script.along_true_path(straight, data)[0].numpy()
+    path_length = 4.0 + np.sqrt(2.0)  # up 4 m, then the diagonal to (1, 5)
+    assert np.allclose(moved[:4], [[0, 1], [0, 2], [0, 3], [0, 4]])
+    assert np.allclose(moved[4], [np.sqrt(0.5), 4.0 + np.sqrt(0.5)])  # 1 m along the diagonal
+    assert np.allclose(moved[5], [1.0 + 6.0 - path_length, 5.0])  # on along the last leg
