@@ -180,9 +180,10 @@ def peak_detection_loss(
     matches: list[Match],
     grid: BEVGrid,
     velocity_map: Tensor | None = None,
+    offset_map: Tensor | None = None,
 ) -> Tensor:
     """The detection loss of heatmap-seeded queries: matched set loss + the heatmap's focal loss
-    (+ the dense velocity loss of a :class:`DenseVelocityHead`'s map)."""
+    (+ the dense losses of a :class:`DenseVelocityHead`'s and a :class:`DenseOffsetHead`'s map)."""
     boxes, labels = batch["gt_boxes"], batch["gt_labels"]
     sets = detection_set_loss(logits, code, boxes, labels, matches, VELOCITY_BOX_CODE_WEIGHTS)
     target = centre_heatmap_targets(
@@ -191,17 +192,17 @@ def peak_detection_loss(
     loss = sets + focal_heatmap_loss(heat, target)
     if velocity_map is not None:
         loss = loss + dense_velocity_loss(velocity_map, boxes, batch["agent_mask"], grid)
+    if offset_map is not None:
+        loss = loss + dense_offset_loss(offset_map, boxes, batch["agent_mask"], grid)
     return loss
 
 
-class DenseVelocityHead(nn.Module):
-    """CenterPoint's velocity regression: a BEV map of (vx, vy) in m/s, read at the peaks.
+class CellMapHead(nn.Module):
+    """A dense two-channel BEV regression map, read at the cells holding given points.
 
-    The matched-query box loss supervises an agent's velocity through one query among ten box
-    terms; this map is supervised at *every* agent's centre cell (:func:`dense_velocity_loss`),
-    straight from the (history-fused) BEV, where an agent's motion shows as the difference
-    between the aligned frames. A query's velocity is the map at its peak cell plus the box
-    head's residual. The last convolution starts at zero, so the model starts as without it.
+    CenterPoint's dense heads: supervised at *every* agent's centre cell (:func:`dense_cell_loss`)
+    rather than through the one matched query among ten box terms. The last convolution starts
+    at zero, so a model starts as without the head.
     """
 
     def __init__(self, dim: int, grid: BEVGrid, size: tuple[int, int]) -> None:
@@ -215,28 +216,64 @@ class DenseVelocityHead(nn.Module):
         nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, bev: Tensor) -> Tensor:
-        """``bev [B, D, R, C]`` -> velocity map ``[B, 2, R, C]``."""
+        """``bev [B, D, R, C]`` -> map ``[B, 2, R, C]``."""
         return self.net(bev)
 
-    def at(self, velocity_map: Tensor, xy: Tensor) -> Tensor:
+    def at(self, cell_map: Tensor, xy: Tensor) -> Tensor:
         """The map at the cells holding ``xy [B, Q, 2]`` -> ``[B, Q, 2]``."""
-        return read_cells(velocity_map, centre_cells(xy, self.grid, self.size)[0])
+        return read_cells(cell_map, centre_cells(xy, self.grid, self.size)[0])
+
+
+class DenseVelocityHead(CellMapHead):
+    """CenterPoint's velocity regression: a BEV map of (vx, vy) in m/s, read at the peaks.
+
+    Straight from the (history-fused) BEV, where an agent's motion shows as the difference
+    between the aligned frames. A query's velocity is the map at its peak cell plus the box
+    head's residual.
+    """
+
+
+class DenseOffsetHead(CellMapHead):
+    """CenterPoint's centre-offset regression: a BEV map of each agent's centre minus the centre
+    of the cell holding it (m), read at the peaks.
+
+    A peak marks a whole BEV cell (2 m on the default grid); with the offset regressed from the
+    attended query alone the centres stayed 0.85 m off on average, about what the cell's own
+    spread gives (0.77 m). This map learns the offset densely from the BEV features at the cell. A query's centre is its peak
+    cell's centre plus the map there plus the box head's residual.
+    """
+
+
+def dense_cell_loss(
+    cell_map: Tensor, target: Tensor, gt_boxes: Tensor, agent_mask: Tensor, grid: BEVGrid
+) -> Tensor:
+    """Mean L1 (summed over the two channels) of the map at each real agent's centre cell against
+    ``target [B, A, 2]``. Agents outside the grid are left out; with none, the loss is zero
+    (and keeps the graph)."""
+
+    size = (cell_map.shape[-2], cell_map.shape[-1])
+    index, inside = centre_cells(gt_boxes[..., :2], grid, size)
+    pred = read_cells(cell_map, index)
+    keep = (agent_mask.bool() & inside).unsqueeze(-1).to(pred.dtype)  # [B, A, 1]
+    error = ((pred - target).abs() * keep).sum()
+    return error / keep.sum().clamp(min=1.0)
 
 
 def dense_velocity_loss(
     velocity_map: Tensor, gt_boxes: Tensor, agent_mask: Tensor, grid: BEVGrid
 ) -> Tensor:
-    """Mean L1 (m/s, summed over vx and vy) of the map at each real agent's centre cell.
+    """:func:`dense_cell_loss` against each agent's (vx, vy), m/s."""
+    return dense_cell_loss(velocity_map, gt_boxes[..., 7:9], gt_boxes, agent_mask, grid)
 
-    Agents outside the grid are left out; with none, the loss is zero (and keeps the graph).
-    """
 
-    size = (velocity_map.shape[-2], velocity_map.shape[-1])
-    index, inside = centre_cells(gt_boxes[..., :2], grid, size)
-    pred = read_cells(velocity_map, index)
-    keep = (agent_mask.bool() & inside).unsqueeze(-1).to(pred.dtype)  # [B, A, 1]
-    error = ((pred - gt_boxes[..., 7:9]).abs() * keep).sum()
-    return error / keep.sum().clamp(min=1.0)
+def dense_offset_loss(
+    offset_map: Tensor, gt_boxes: Tensor, agent_mask: Tensor, grid: BEVGrid
+) -> Tensor:
+    """:func:`dense_cell_loss` against each agent's centre minus its centre cell's centre, m."""
+    size = (offset_map.shape[-2], offset_map.shape[-1])
+    index, _ = centre_cells(gt_boxes[..., :2], grid, size)
+    cell_centres = bev_cell_centres(grid, size).to(gt_boxes).flatten(0, 1)[index]  # [B, A, 2]
+    return dense_cell_loss(offset_map, gt_boxes[..., :2] - cell_centres, gt_boxes, agent_mask, grid)
 
 
 def add_dense_velocity(
@@ -252,3 +289,18 @@ def add_dense_velocity(
     velocity_map = head(bev)
     velocity = code[..., 8:10] + head.at(velocity_map, peak_xy)
     return torch.cat([code[..., :8], velocity], dim=-1), velocity_map
+
+
+def add_dense_offset(
+    head: DenseOffsetHead | None, bev: Tensor, code: Tensor, peak_xy: Tensor
+) -> tuple[Tensor, Tensor | None]:
+    """``(box code with the map's offset at each peak added to its centre, offset map)``.
+
+    Without a head (the default models) the code is returned as it is, with no map.
+    """
+
+    if head is None:
+        return code, None
+    offset_map = head(bev)
+    centre = code[..., :2] + head.at(offset_map, peak_xy)
+    return torch.cat([centre, code[..., 2:]], dim=-1), offset_map

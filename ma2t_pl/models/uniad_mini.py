@@ -27,9 +27,11 @@ from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
 from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, fuse_history, temporal_parts
 from ma2t_pl.models.heatmap import (
+    DenseOffsetHead,
     DenseVelocityHead,
     HeatmapQueries,
     PeakBoxHead,
+    add_dense_offset,
     add_dense_velocity,
     peak_detection_loss,
 )
@@ -97,7 +99,9 @@ class UniADMini(EndToEndModel):
     BEV does: one frame shows where agents are, several how fast they move. ``image_stride=4``
     gives the image backbone twice the feature resolution (default 8).
     ``dense_velocity=True`` adds CenterPoint's dense velocity map, supervised at every agent's
-    centre cell and read at each query's peak (:class:`DenseVelocityHead`); off by default.
+    centre cell and read at each query's peak (:class:`DenseVelocityHead`); ``dense_offset=True``
+    the same for the centre's offset within its BEV cell (:class:`DenseOffsetHead`); both off by
+    default.
 
     Every interface tensor is standardised (LayerNorm without affine: zero mean, unit variance per
     token) right before its injection point, so a feature noise budget such as linf 0.1 is the
@@ -128,6 +132,7 @@ class UniADMini(EndToEndModel):
         image_stride: int = 8,
         occ_stride: int = 1,
         dense_velocity: bool = False,
+        dense_offset: bool = False,
     ) -> None:
         super().__init__()
         if occ_stride < 1 or bev_size[0] % occ_stride or bev_size[1] % occ_stride:
@@ -151,6 +156,7 @@ class UniADMini(EndToEndModel):
         self.velocity_head = (
             DenseVelocityHead(dim, grid, tuple(bev_size)) if dense_velocity else None
         )
+        self.offset_head = DenseOffsetHead(dim, grid, tuple(bev_size)) if dense_offset else None
         # map
         self.map_seg_head = DenseHead(dim, len(MAP_CLASSES), grid.shape)
         self.map_decoder = QueryDecoder(num_map_queries, dim, layers=1)
@@ -186,6 +192,7 @@ class UniADMini(EndToEndModel):
         )
         logits, code = self.det_head(track_q[:, :q], peak_xy)
         code, velocity_map = add_dense_velocity(self.velocity_head, bev, code, peak_xy)
+        code, offset_map = add_dense_offset(self.offset_head, bev, code, peak_xy)
         out.update(det_boxes=decode_boxes(code), det_scores=scores, det_labels=labels)
 
         # map
@@ -230,7 +237,9 @@ class UniADMini(EndToEndModel):
 
         losses: dict[str, Tensor] = {}
         if has_targets(batch, UNIAD_TARGET_KEYS, type(self).__name__):
-            losses = self.losses(batch, out, heat, logits, code, trajs, mode_scores, velocity_map)
+            losses = self.losses(
+                batch, out, heat, logits, code, trajs, mode_scores, velocity_map, offset_map
+            )
         return ModelOutput(out, losses)
 
     def losses(
@@ -243,6 +252,7 @@ class UniADMini(EndToEndModel):
         trajs: Tensor,
         mode_scores: Tensor,
         velocity_map: Tensor | None = None,
+        offset_map: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """One unweighted loss per module; ``trajs``/``mode_scores`` include the ego row.
 
@@ -252,7 +262,9 @@ class UniADMini(EndToEndModel):
         matches = match_detections(
             logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
         )
-        track = peak_detection_loss(heat, logits, code, batch, matches, self.grid, velocity_map)
+        track = peak_detection_loss(
+            heat, logits, code, batch, matches, self.grid, velocity_map, offset_map
+        )
 
         # motion rows: matched agents, then the ego query against the ego's (shorter) future
         q = self.num_queries

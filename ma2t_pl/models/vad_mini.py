@@ -30,9 +30,11 @@ from ma2t_pl.injection import EndToEndModel, InjectionPoint, ModelOutput
 from ma2t_pl.models.backbone import ImageBackbone
 from ma2t_pl.models.bev import DEFAULT_HEIGHTS, BEVEncoder, fuse_history, temporal_parts
 from ma2t_pl.models.heatmap import (
+    DenseOffsetHead,
     DenseVelocityHead,
     HeatmapQueries,
     PeakBoxHead,
+    add_dense_offset,
     add_dense_velocity,
     peak_detection_loss,
 )
@@ -106,7 +108,9 @@ class VADMini(EndToEndModel):
     BEV does: one frame shows where agents are, several how fast they move. ``image_stride=4``
     gives the image backbone twice the feature resolution (default 8).
     ``dense_velocity=True`` adds CenterPoint's dense velocity map, supervised at every agent's
-    centre cell and read at each query's peak (:class:`DenseVelocityHead`); off by default.
+    centre cell and read at each query's peak (:class:`DenseVelocityHead`); ``dense_offset=True``
+    the same for the centre's offset within its BEV cell (:class:`DenseOffsetHead`); both off by
+    default.
 
     Interface tensors are standardised (LayerNorm without affine) right before injection, so a
     feature noise budget means the same at every point.
@@ -133,6 +137,7 @@ class VADMini(EndToEndModel):
         history: int = 0,
         image_stride: int = 8,
         dense_velocity: bool = False,
+        dense_offset: bool = False,
     ) -> None:
         super().__init__()
         self.grid = grid
@@ -148,6 +153,7 @@ class VADMini(EndToEndModel):
         self.velocity_head = (
             DenseVelocityHead(dim, grid, tuple(bev_size)) if dense_velocity else None
         )
+        self.offset_head = DenseOffsetHead(dim, grid, tuple(bev_size)) if dense_offset else None
         # map
         self.map_decoder = QueryDecoder(num_map_queries, dim, layers=2)
         self.map_cls = mlp(dim, dim, len(MAP_VECTOR_CLASSES) + 1)
@@ -176,6 +182,7 @@ class VADMini(EndToEndModel):
         heat, det_q, peak_xy, scores, labels = self.det_queries(bev, tokens)
         logits, code = self.det_head(det_q, peak_xy)
         code, velocity_map = add_dense_velocity(self.velocity_head, bev, code, peak_xy)
+        code, offset_map = add_dense_offset(self.offset_head, bev, code, peak_xy)
         out.update(det_boxes=decode_boxes(code), det_scores=scores, det_labels=labels)
 
         map_q = self.map_decoder(tokens)
@@ -209,7 +216,9 @@ class VADMini(EndToEndModel):
 
         losses: dict[str, Tensor] = {}
         if has_targets(batch, VAD_TARGET_KEYS, type(self).__name__):
-            losses = self.losses(batch, out, heat, logits, code, map_logits, map_unit, velocity_map)
+            losses = self.losses(
+                batch, out, heat, logits, code, map_logits, map_unit, velocity_map, offset_map
+            )
         return ModelOutput(out, losses)
 
     def losses(
@@ -222,13 +231,16 @@ class VADMini(EndToEndModel):
         map_logits: Tensor,
         map_unit: Tensor,
         velocity_map: Tensor | None = None,
+        offset_map: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """One unweighted loss per module; Det is the matched set loss plus the heatmap's."""
 
         matches = match_detections(
             logits, code, batch["gt_boxes"], batch["gt_labels"], batch["agent_mask"]
         )
-        det = peak_detection_loss(heat, logits, code, batch, matches, self.grid, velocity_map)
+        det = peak_detection_loss(
+            heat, logits, code, batch, matches, self.grid, velocity_map, offset_map
+        )
 
         gt_unit = grid_to_unit(batch["map_vectors"], self.grid)
         map_matches = match_polylines(map_logits, map_unit, gt_unit, batch["map_vector_labels"])

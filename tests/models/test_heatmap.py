@@ -91,3 +91,27 @@ def test_dense_velocity_is_added_at_the_peak_cell_and_starts_at_zero() -> None:
     fake[0, :, 0, 2] = torch.tensor([1.0, 2.0])
     torch.testing.assert_close(head.at(fake, peaks), torch.tensor([[[1.0, 2.0], [0.0, 0.0]]]))
     assert add_dense_velocity(None, bev, code, peaks) == (code, None)
+
+
+def test_dense_offset_loss_targets_the_centre_within_its_cell() -> None:
+    from ma2t_pl.models.heatmap import DenseOffsetHead, add_dense_offset, dense_offset_loss
+
+    offset_map = torch.zeros(1, 2, 4, 4)
+    offset_map[0, :, 0, 2] = torch.tensor([0.25, 0.5])  # the cell of (0.5, -2.5): centre (1, -3)
+    boxes = torch.zeros(1, 3, 9)
+    boxes[0, 0, :2] = torch.tensor([0.5, -2.5])  # offset (-0.5, 0.5): |0.25 + 0.5| + 0 = 0.75
+    boxes[0, 1, :2] = torch.tensor([-3.0, 3.0])  # a cell's very centre, map 0 there: 0
+    boxes[0, 2, :2] = torch.tensor([9.0, 0.0])  # outside the grid: left out
+    mask = torch.tensor([[True, True, True]])
+    torch.testing.assert_close(
+        dense_offset_loss(offset_map, boxes, mask, GRID), torch.tensor(0.375)
+    )
+
+    head = DenseOffsetHead(8, GRID, (4, 4))
+    code, peaks = torch.randn(1, 2, 10), torch.tensor([[[1.0, -3.0], [-3.0, 3.0]]])
+    same, made = add_dense_offset(head, torch.randn(1, 8, 4, 4), code, peaks)
+    torch.testing.assert_close(same, code)  # zero-initialised: the model starts as without it
+    assert made.shape == (1, 2, 4, 4)
+    moved = torch.cat([code[..., :2] + head.at(offset_map, peaks), code[..., 2:]], dim=-1)
+    torch.testing.assert_close(moved[0, 0, :2], code[0, 0, :2] + torch.tensor([0.25, 0.5]))
+    assert add_dense_offset(None, torch.randn(1, 8, 4, 4), code, peaks) == (code, None)
