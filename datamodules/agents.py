@@ -34,6 +34,16 @@ CORRIDOR_MARGIN = 0.35  # m either side
 CORRIDOR_OVERLAP = 3.0  # m
 
 
+def idm_desired_gap(speed: np.ndarray, lead_speed: np.ndarray) -> np.ndarray:
+    """The IDM's desired gap ``s*`` (m) behind an obstacle moving at ``lead_speed``."""
+    v = speed
+    return (
+        IDM_MIN_GAP
+        + v * IDM_HEADWAY
+        + v * (v - lead_speed) / (2 * np.sqrt(IDM_MAX_ACCEL * IDM_COMFORT_BRAKE))
+    )
+
+
 def idm_acceleration(
     speed: np.ndarray, desired_speed: np.ndarray, gap: np.ndarray, lead_speed: np.ndarray
 ) -> np.ndarray:
@@ -41,11 +51,7 @@ def idm_acceleration(
     moving at ``lead_speed`` (``gap`` inf: a free road); one place, so that planners written
     against this world (``scripts/ego_predictability.py``) drive by the very same rule."""
     v = speed
-    s_star = (
-        IDM_MIN_GAP
-        + v * IDM_HEADWAY
-        + v * (v - lead_speed) / (2 * np.sqrt(IDM_MAX_ACCEL * IDM_COMFORT_BRAKE))
-    )
+    s_star = idm_desired_gap(v, lead_speed)
     interaction = np.where(
         np.isfinite(gap), (np.maximum(s_star, IDM_MIN_GAP) / np.maximum(gap, 0.1)) ** 2, 0
     )

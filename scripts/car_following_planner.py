@@ -41,19 +41,18 @@ from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ego_predictability import desired_speed  # noqa: E402
+from ego_predictability import LeadView, idm_distances  # noqa: E402
 
 from datamodules.agents import (  # noqa: E402
     CORRIDOR_BASE,
     CORRIDOR_MARGIN,
     CORRIDOR_OVERLAP,
     CORRIDOR_PER_SPEED,
-    idm_acceleration,
 )
 from datamodules.datamodule import NuScenesDataModule  # noqa: E402
 from datamodules.rig import LIDAR_TRANSLATION  # noqa: E402
-from datamodules.spec import EGO_LENGTH, EGO_WIDTH, KEYFRAME_HZ, PLAN_STEPS  # noqa: E402
-from datamodules.world import EGO_REAR_AXLE, SIM_HZ  # noqa: E402
+from datamodules.spec import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS  # noqa: E402
+from datamodules.world import EGO_REAR_AXLE  # noqa: E402
 from ma2t_pl.baselines import (  # noqa: E402
     PLAN_KEYS,
     fit_blind_planner,
@@ -140,21 +139,12 @@ def follow(
     gap: float,
     lead_speed: float,
 ) -> np.ndarray:
-    """Waypoints ``[PLAN_STEPS, 2]``: the IDM's distances placed along ``path``."""
+    """Waypoints ``[PLAN_STEPS, 2]``: the IDM's distances (``ego_predictability.idm_distances``,
+    the obstacle keeping its speed) placed along ``path``."""
     s_path, xy, _ = path
-    v0 = desired_speed(speed, accel, gap, lead_speed)
-    v, s, dt = speed, 0.0, 1.0 / SIM_HZ
-    per_keyframe = round(SIM_HZ / KEYFRAME_HZ)
-    out = []
-    for step in range(PLAN_STEPS * per_keyframe):
-        acc = float(idm_acceleration(np.array(v), np.array(v0), np.array(gap), lead_speed))
-        new_v = max(v + acc * dt, 0.0)
-        s += (v + new_v) / 2 * dt
-        gap += lead_speed * dt - (v + new_v) / 2 * dt  # inf stays inf
-        v = new_v
-        if (step + 1) % per_keyframe == 0:
-            out.append([np.interp(s, s_path, xy[:, 0]), np.interp(s, s_path, xy[:, 1])])
-    return np.array(out)
+    view = LeadView(0.0, speed, accel, gap, lead_speed, 0.0)
+    covered = idm_distances(view, PLAN_STEPS, lead_accel=False)
+    return np.stack([np.interp(covered, s_path, xy[:, 0]), np.interp(covered, s_path, xy[:, 1])], 1)
 
 
 PATH_KINDS = ("arc", "true_path", "planned")

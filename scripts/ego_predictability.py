@@ -37,17 +37,17 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from datamodules.agents import (
-    IDM_COMFORT_BRAKE,
-    IDM_HEADWAY,
     IDM_MAX_ACCEL,
     IDM_MIN_GAP,
     Simulation,
     idm_acceleration,
+    idm_desired_gap,
 )
 from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE
 from datamodules.world import EGO_REAR_AXLE, SIM_HZ, build_scene, ego_frame_origin
@@ -90,11 +90,7 @@ def desired_speed(speed: float, accel: float, gap: float, lead_speed: float) -> 
     """The desired speed under which the IDM accelerates by ``accel`` now: ``(v / v0)^4 =
     1 - a / a_max - (s* / gap)^2``; ``MAX_DESIRED_SPEED`` when that gives none (standing,
     braking hard), which is what a free road's ``(v / v0)^4 ~ 0`` says anyway."""
-    s_star = (
-        IDM_MIN_GAP
-        + speed * IDM_HEADWAY
-        + speed * (speed - lead_speed) / (2 * np.sqrt(IDM_MAX_ACCEL * IDM_COMFORT_BRAKE))
-    )
+    s_star = float(idm_desired_gap(np.array(speed), np.array(lead_speed)))
     interaction = (max(s_star, IDM_MIN_GAP) / max(gap, 0.1)) ** 2 if np.isfinite(gap) else 0.0
     ratio = 1.0 - accel / IDM_MAX_ACCEL - interaction
     if speed < 0.5 or ratio < 0.05:
@@ -114,30 +110,45 @@ class LeadView:
     lead_accel: float
 
 
-def follow_lead(sim: Simulation, view: LeadView, keyframes: int, lead_accel: bool) -> np.ndarray:
-    """The ego frame's origin at the next ``keyframes`` keyframes when the ego drives the IDM
-    along its route (its curve speed limits included) behind ``view``'s obstacle, which keeps
-    its speed (or its acceleration): ``[keyframes, 2]``."""
-    route = sim.path_index[:1]
+def idm_distances(
+    view: LeadView,
+    keyframes: int,
+    lead_accel: bool,
+    speed_limit: Callable[[float], float] | None = None,
+) -> np.ndarray:
+    """Metres the ego covers by each of the next ``keyframes`` keyframes driving the IDM behind
+    ``view``'s obstacle, which keeps its speed (or its acceleration), towards the desired speed
+    read back from ``view`` (capped by ``speed_limit(metres covered)`` when given)."""
     v0 = desired_speed(view.speed, view.accel, view.gap, view.lead_speed)
-    s, v, gap, lead_v = view.s, view.speed, view.gap, view.lead_speed
+    v, gap, lead_v, covered = view.speed, view.gap, view.lead_speed, 0.0
     lead_a = view.lead_accel if lead_accel else 0.0
     per_keyframe, dt = round(SIM_HZ / KEYFRAME_HZ), 1.0 / SIM_HZ
     out = []
     for step in range(keyframes * per_keyframe):
-        limit = float(sim._lookup(route, np.array([s]))[2][0])
-        v_des = max(min(v0, limit), 0.05)
+        v_des = v0 if speed_limit is None else max(min(v0, speed_limit(covered)), 0.05)
         acc = float(idm_acceleration(np.array(v), np.array(v_des), np.array(gap), np.array(lead_v)))
         new_v = max(v + acc * dt, 0.0)
         new_lead_v = max(lead_v + lead_a * dt, 0.0)
-        s += (v + new_v) / 2 * dt
+        covered += (v + new_v) / 2 * dt
         gap += (lead_v + new_lead_v) / 2 * dt - (v + new_v) / 2 * dt  # inf stays inf
         v, lead_v = new_v, new_lead_v
         if (step + 1) % per_keyframe == 0:
-            xy, yaw, _ = sim._lookup(route, np.array([s]))
-            heading = np.array([np.cos(yaw[0]), np.sin(yaw[0])])
-            out.append(xy[0] - EGO_REAR_AXLE * heading)
+            out.append(covered)
     return np.array(out)
+
+
+def follow_lead(sim: Simulation, view: LeadView, keyframes: int, lead_accel: bool) -> np.ndarray:
+    """The ego frame's origin at the next ``keyframes`` keyframes when the ego drives
+    :func:`idm_distances` along its route, the route's curve speed limits included:
+    ``[keyframes, 2]``."""
+    route = sim.path_index[:1]
+
+    def limit(covered: float) -> float:
+        return float(sim._lookup(route, np.array([view.s + covered]))[2][0])
+
+    s = view.s + idm_distances(view, keyframes, lead_accel, limit)
+    xy, yaw, _ = sim._lookup(np.repeat(route, len(s)), s)
+    return xy - EGO_REAR_AXLE * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
 
 
 def lead_view(sim: Simulation, previous_speed: np.ndarray, ego_accel: float) -> LeadView:
@@ -156,7 +167,7 @@ def lead_view(sim: Simulation, previous_speed: np.ndarray, ego_accel: float) -> 
     )  # fmt: skip
 
 
-def perceived(view: LeadView, gap_sd: float, speed_sd: float, rng: np.random.Generator):
+def perceived(view: LeadView, gap_sd: float, speed_sd: float, rng: np.random.Generator) -> LeadView:
     """``view`` with Gaussian errors on the obstacle's gap and speed (none on a clear road)."""
     if not np.isfinite(view.gap):
         return view
