@@ -170,7 +170,8 @@ def clip_polyline(points: np.ndarray, grid: BEVGrid) -> list[np.ndarray]:
     ratio = np.divide(q, p, out=np.zeros_like(q), where=p != 0)
     t0 = np.max(np.where(p < 0, ratio, 0.0), axis=1, initial=0.0)
     t1 = np.min(np.where(p > 0, ratio, 1.0), axis=1, initial=1.0)
-    outside = ((p == 0) & (q < 0)).any(axis=1) | (t0 > t1)  # parallel to an edge, beyond it
+    # outside: parallel to an edge and beyond it, or entering after it has left
+    outside = ((p == 0) & (q < 0)).any(axis=1) | (t0 > t1)
     starts, ends = a + t0[:, None] * d, a + t1[:, None] * d
     inside = ~outside
     # segment k runs on into k + 1 when both are inside and k does not leave the range

@@ -194,8 +194,8 @@ def along_true_path(plans: Tensor, data: Mapping[str, Tensor]) -> Tensor:
 def report(
     train: Mapping[str, Tensor], val: Mapping[str, Tensor], seeds: tuple[int, ...] = (0, 1)
 ) -> dict[str, float]:
-    """Planning L2 at 1 / 2 / 3 s and their mean of each planner (blind and blind_path: the
-    mean over ``seeds`` of the blind protocol)."""
+    """Planning L2 at 1 / 2 / 3 s and their mean of each planner; the three built on the blind
+    planner are the mean over ``seeds`` of its protocol."""
     target, mask = val["ego_fut_traj"], val["ego_fut_mask"]
     plans = {
         "kinematic": [kinematic_prior(val["ego_status"], PLAN_STEPS)],

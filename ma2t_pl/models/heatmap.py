@@ -239,8 +239,9 @@ class DenseOffsetHead(CellMapHead):
 
     A peak marks a whole BEV cell (2 m on the default grid); with the offset regressed from the
     attended query alone the centres stayed 0.85 m off on average, about what the cell's own
-    spread gives (0.77 m). This map learns the offset densely from the BEV features at the cell. A query's centre is its peak
-    cell's centre plus the map there plus the box head's residual.
+    spread gives (0.77 m). This map learns the offset densely from the BEV features at the cell
+    (0.76 m in the one run so far, docs/vanilla_models.md). A query's centre is its peak cell's
+    centre plus the map there plus the box head's residual.
     """
 
 
@@ -276,31 +277,30 @@ def dense_offset_loss(
     return dense_cell_loss(offset_map, gt_boxes[..., :2] - cell_centres, gt_boxes, agent_mask, grid)
 
 
-def add_dense_velocity(
-    head: DenseVelocityHead | None, bev: Tensor, code: Tensor, peak_xy: Tensor
+def add_at_peaks(
+    head: CellMapHead | None, bev: Tensor, code: Tensor, peak_xy: Tensor, first: int
 ) -> tuple[Tensor, Tensor | None]:
-    """``(box code with the map's velocity at each peak added to vx, vy, velocity map)``.
+    """``(box code with the head's map at each peak added to code[..., first:first + 2], map)``.
 
     Without a head (the default models) the code is returned as it is, with no map.
     """
 
     if head is None:
         return code, None
-    velocity_map = head(bev)
-    velocity = code[..., 8:10] + head.at(velocity_map, peak_xy)
-    return torch.cat([code[..., :8], velocity], dim=-1), velocity_map
+    cell_map = head(bev)
+    added = code[..., first : first + 2] + head.at(cell_map, peak_xy)
+    return torch.cat([code[..., :first], added, code[..., first + 2 :]], dim=-1), cell_map
+
+
+def add_dense_velocity(
+    head: DenseVelocityHead | None, bev: Tensor, code: Tensor, peak_xy: Tensor
+) -> tuple[Tensor, Tensor | None]:
+    """The velocity map at each peak added to the code's (vx, vy): :func:`add_at_peaks`."""
+    return add_at_peaks(head, bev, code, peak_xy, first=8)
 
 
 def add_dense_offset(
     head: DenseOffsetHead | None, bev: Tensor, code: Tensor, peak_xy: Tensor
 ) -> tuple[Tensor, Tensor | None]:
-    """``(box code with the map's offset at each peak added to its centre, offset map)``.
-
-    Without a head (the default models) the code is returned as it is, with no map.
-    """
-
-    if head is None:
-        return code, None
-    offset_map = head(bev)
-    centre = code[..., :2] + head.at(offset_map, peak_xy)
-    return torch.cat([centre, code[..., 2:]], dim=-1), offset_map
+    """The offset map at each peak added to the code's centre (x, y): :func:`add_at_peaks`."""
+    return add_at_peaks(head, bev, code, peak_xy, first=0)
