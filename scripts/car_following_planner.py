@@ -42,6 +42,7 @@ from torch import Tensor
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from ego_predictability import LeadView, idm_distances  # noqa: E402
+from planning_headroom import add_data_arguments, load_splits  # noqa: E402
 
 from datamodules.agents import (  # noqa: E402
     CORRIDOR_BASE,
@@ -49,14 +50,12 @@ from datamodules.agents import (  # noqa: E402
     CORRIDOR_OVERLAP,
     CORRIDOR_PER_SPEED,
 )
-from datamodules.datamodule import NuScenesDataModule  # noqa: E402
 from datamodules.rig import LIDAR_TRANSLATION  # noqa: E402
 from datamodules.spec import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS  # noqa: E402
 from datamodules.world import EGO_REAR_AXLE  # noqa: E402
 from ma2t_pl.baselines import (  # noqa: E402
     PLAN_KEYS,
     fit_blind_planner,
-    gather,
     plan_l2_at_steps,
     select_blind_steps,
 )
@@ -220,18 +219,9 @@ def report(
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
-    parser.add_argument("--version", default="v1.0-trainval")
-    parser.add_argument("--val-scenes", type=int, default=8)
-    args = parser.parse_args(argv)
-    dm = NuScenesDataModule(
-        dataroot=args.dataroot, version=args.version, val_scenes=args.val_scenes,
-        num_workers=0, batch_size=32,
-    )  # fmt: skip
-    dm.prepare_data()
-    dm.setup("fit")
-    train = gather(dm.train_dataloader(), PLAN_KEYS + ("scene_index",))
-    result = report(train, gather(dm.val_dataloader(), PLAN_KEYS + BOX_KEYS))
+    add_data_arguments(parser)
+    train, val = load_splits(parser.parse_args(argv), PLAN_KEYS, PLAN_KEYS + BOX_KEYS)
+    result = report(train, val)
     print(json.dumps(result, indent=2))
     return result
 

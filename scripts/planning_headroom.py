@@ -125,20 +125,32 @@ def headroom_report(
     return report
 
 
-def main(argv: list[str] | None = None) -> dict[str, float]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """The dataroot options of the planning scripts (default: the embedded synthetic data)."""
     parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
     parser.add_argument("--version", default="v1.0-trainval")
     parser.add_argument("--val-scenes", type=int, default=8)
-    args = parser.parse_args(argv)
+
+
+def load_splits(
+    args: argparse.Namespace, train_keys: tuple[str, ...], val_keys: tuple[str, ...]
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """The training split's ``train_keys`` (with ``scene_index``) and the val split's
+    ``val_keys``, gathered from the datamodule of :func:`add_data_arguments`' options."""
     dm = NuScenesDataModule(
         dataroot=args.dataroot, version=args.version, val_scenes=args.val_scenes,
         num_workers=0, batch_size=32,
     )  # fmt: skip
     dm.prepare_data()
     dm.setup("fit")
-    train = gather(dm.train_dataloader(), PLAN_KEYS + LEAD_KEYS + ("scene_index",))
-    val = gather(dm.val_dataloader(), PLAN_KEYS + LEAD_KEYS)
+    train = gather(dm.train_dataloader(), (*train_keys, "scene_index"))
+    return train, gather(dm.val_dataloader(), val_keys)
+
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_data_arguments(parser)
+    train, val = load_splits(parser.parse_args(argv), PLAN_KEYS + LEAD_KEYS, PLAN_KEYS + LEAD_KEYS)
     report = headroom_report(train, val)
     print(json.dumps(report, indent=2))
     return report
