@@ -209,11 +209,24 @@ def baseline_report(
     train_batches: Iterable[Mapping[str, Any]],
     val_batches: Iterable[Mapping[str, Any]],
     blind_max_steps: int = BLIND_MAX_STEPS,
+    val_samples: int | None = None,
 ) -> dict[str, float]:
-    """Every trivial baseline on the validation split, as one flat dict of floats."""
+    """Every trivial baseline on the validation split, as one flat dict of floats.
+
+    ``val_samples`` keeps the first validation samples only, in loader order: the samples an
+    evaluation limited to its first batches sees (the ``small`` preset's 8 batches of 4), so its
+    tables can be read against the blind planner on the very same samples.
+    """
 
     train = gather(train_batches, PLAN_KEYS + ("scene_index",))
     val = gather(val_batches, PLAN_KEYS + MOTION_KEYS)
+    if val_samples is not None:
+        n = len(val["command"])
+        if not 0 < val_samples <= n:
+            raise ValueError(
+                f"val_samples must be in 1..{n} (the validation split), got {val_samples}"
+            )
+        val = {k: v[:val_samples] for k, v in val.items()}
     report: dict[str, float] = {}
     means = command_mean_planner(train)
     cm = plan_l2_at_steps(means[val["command"]], val["ego_fut_traj"], val["ego_fut_mask"])

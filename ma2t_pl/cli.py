@@ -96,6 +96,13 @@ def baselines_main(args: list[str]) -> dict[str, float]:
         help="most Adam steps of the blind planner (the held-out curve picks up to this many; "
         "default 3000)",
     )
+    parser.add_argument(
+        "--val-samples",
+        type=int,
+        default=None,
+        help="judge on the first N validation samples only, in loader order (the samples of an "
+        "evaluation limited to its first N / batch-size batches; default: the whole split)",
+    )
     ns = parser.parse_args(args)
 
     import json
@@ -117,7 +124,13 @@ def baselines_main(args: list[str]) -> dict[str, float]:
     )
     dm.prepare_data()
     dm.setup("fit")
-    report = baseline_report(dm.train_dataloader(), dm.val_dataloader(), max_steps)
+    val_loader = dm.val_dataloader()
+    n_val = len(val_loader.dataset)
+    if ns.val_samples is not None and not 0 < ns.val_samples <= n_val:
+        parser.error(
+            f"--val-samples must be in 1..{n_val} (the validation split), got {ns.val_samples}"
+        )
+    report = baseline_report(dm.train_dataloader(), val_loader, max_steps, ns.val_samples)
     text = json.dumps(report, indent=2)
     print(text)
     if ns.out is not None:

@@ -7,11 +7,14 @@ import math
 import pytest
 import torch
 
+from datamodules.datamodule import NuScenesDataModule
 from ma2t_pl.baselines import (
+    PLAN_KEYS,
     blind_planner_report,
     command_mean_planner,
     constant_velocity_motion,
     fit_blind_planner,
+    gather,
     holdout_split,
     plan_l2_at_steps,
     select_blind_steps,
@@ -139,6 +142,48 @@ def test_baselines_command_reports_every_baseline(small_dataroot, tmp_path):
         assert math.isfinite(report[key])
     assert math.isnan(report["blind_plan_l2_3s"])
     assert (tmp_path / "b.json").is_file()
+
+
+def test_baselines_on_the_first_val_samples_judge_exactly_those(small_dataroot, tmp_path):
+    args = [
+        "baselines",
+        f"--dataroot={small_dataroot}",
+        "--version=v1.0-mini",
+        "--val-scenes=1",
+        f"--cache-dir={tmp_path}",
+        "--blind-max-steps=100",
+    ]
+    whole, first = main(args), main([*args, "--val-samples=1"])
+    # the command-mean planner is fitted on the training split only, so its error on the first
+    # sample is its alone and differs from the whole split's
+    dm = NuScenesDataModule(
+        dataroot=small_dataroot, version="v1.0-mini", val_scenes=1, cache_dir=tmp_path
+    )
+    dm.setup("fit")
+    train = gather(dm.train_dataloader(), PLAN_KEYS)
+    val = {k: v[:1] for k, v in gather(dm.val_dataloader(), PLAN_KEYS).items()}
+    expected = plan_l2_at_steps(
+        command_mean_planner(train)[val["command"]], val["ego_fut_traj"], val["ego_fut_mask"]
+    )
+    assert first["command_mean_plan_l2_1s"] == pytest.approx(expected["plan_l2_1s"])
+    assert first["command_mean_plan_l2_1s"] != whole["command_mean_plan_l2_1s"]
+
+
+def test_baselines_command_refuses_more_val_samples_than_the_split(
+    small_dataroot, tmp_path, capsys
+):
+    with pytest.raises(SystemExit):
+        main(
+            [
+                "baselines",
+                f"--dataroot={small_dataroot}",
+                "--version=v1.0-mini",
+                "--val-scenes=1",
+                f"--cache-dir={tmp_path}",
+                "--val-samples=999",
+            ]
+        )
+    assert "--val-samples must be in 1.." in capsys.readouterr().err
 
 
 def test_baselines_command_refuses_too_few_blind_steps(capsys):
