@@ -41,8 +41,9 @@ from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, MAX_HISTORY, BEVG
 
 # Part of the synthetic dataroot's folder name: bump it whenever the generator writes other
 # files for the same seed, so an older dataroot in the cache is never taken for the current one
-# (v2: the CAN bus expansion, which gives the ego's speed at a scene's first sample).
-SYNTHETIC_FORMAT = "v2"
+# (v2: the CAN bus expansion, which gives the ego's speed at a scene's first sample; v3: lanes,
+# their centrelines and the lane graph in the map expansion, every other file as in v2).
+SYNTHETIC_FORMAT = "v3"
 _PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
 _STRINGS = ("sample_token", "scene_token")
 

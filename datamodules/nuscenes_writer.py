@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -459,11 +459,51 @@ def _write_expansion(path: Path, sc: SceneLog) -> None:
                 ],
             }
         )
+    arcline_paths, connectivity = _write_lanes(sc, layers, polygon, line)
     doc = {
         "version": "1.3",
         **layers,
-        "arcline_path_3": {},
-        "connectivity": {},
+        "arcline_path_3": arcline_paths,
+        "connectivity": connectivity,
         "canvas_edge": list(_map_bounds(sc)),
     }
     path.write_text(json.dumps(doc))
+
+
+def _write_lanes(
+    sc: SceneLog,
+    layers: dict[str, list],
+    polygon: Callable[[np.ndarray], str],
+    line: Callable[[np.ndarray], tuple[str, list[str]]],
+) -> tuple[dict, dict]:
+    """``lane`` and ``lane_connector`` records (polygon, start and end edge lines), their
+    centrelines as ``arcline_path_3`` and the lane graph as ``connectivity``, keyed by token."""
+    tokens = [token("lane", sc.location, k) for k in range(len(sc.map.lanes))]
+    arcline_paths: dict[str, list] = {}
+    connectivity: dict[str, dict[str, list[str]]] = {
+        t: {"incoming": [], "outgoing": []} for t in tokens
+    }
+    for k, lane in enumerate(sc.map.lanes):
+        t, ring = tokens[k], np.asarray(lane.polygon)
+        half = len(ring) // 2  # right side forwards, then left side backwards
+        if lane.connector:
+            layers["lane_connector"].append({"token": t, "polygon_token": polygon(ring)})
+        else:
+            layers["lane"].append(
+                {
+                    "token": t,
+                    "polygon_token": polygon(ring),
+                    "lane_type": "CAR",
+                    "from_edge_line_token": line(ring[[0, -1]])[0],
+                    "to_edge_line_token": line(ring[[half - 1, half]])[0],
+                    "left_lane_divider_segments": [],
+                    "right_lane_divider_segments": [],
+                    "left_lane_divider_segment_nodes": [],
+                    "right_lane_divider_segment_nodes": [],
+                }
+            )
+        arcline_paths[t] = lane.arclines
+        for j in lane.outgoing:
+            connectivity[t]["outgoing"].append(tokens[j])
+            connectivity[tokens[j]]["incoming"].append(t)
+    return arcline_paths, connectivity

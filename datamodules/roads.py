@@ -4,7 +4,8 @@ A layout is built like a turtle drawing: a list of pieces (straight, curve, junc
 right or straight crossing) is laid end to end along a *spine*, the road's centre line. Every lane,
 shoulder and sidewalk is the spine offset sideways, except inside junctions where a path at offset
 ``o`` turns along a line-arc-line corner, so all paths of a layout stay consistent. The map
-(drivable area, dividers, zebra crossings) comes from the same pieces, in the global frame.
+(drivable area, dividers, zebra crossings, and the lanes with their centrelines in closed form as
+arcline paths) comes from the same pieces, in the global frame.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datamodules.scene_types import MapGeometry
+from datamodules import arclines
+from datamodules.scene_types import LaneGeometry, MapGeometry
 
 LANE_WIDTH = 3.5
 SHOULDER = 2.2  # drivable strip right of the outer lane, where cars park
@@ -147,6 +149,67 @@ def _piece_local(piece: Piece, offset: float, half_width: float) -> tuple[np.nda
     return _corner(start, corner, end, radius), np.array([cx, s * reach, s * np.pi / 2])
 
 
+def _piece_arclines(
+    piece: Piece, offset: float, half_width: float
+) -> list[tuple[tuple[float, float, float], str, float, list[float]]]:
+    """The path at lateral ``offset`` through one piece as arclines (start pose, shape, radius,
+    segment lengths) in the piece's local frame: the closed form of :func:`_piece_local`."""
+    start = (0.0, -offset, 0.0)
+    straight = arclines.STRAIGHT_RADIUS
+    if piece.kind == "line":
+        return [(start, "LSL", straight, [0.0, piece.length, 0.0])]
+    if piece.kind == "arc":
+        sign = float(np.sign(piece.angle))
+        radius = piece.radius + sign * offset
+        shape = "LSL" if sign > 0 else "RSR"
+        return [(start, shape, radius, [radius * abs(piece.angle), 0.0, 0.0])]
+    reach = APPROACH + half_width
+    if piece.turn == 0:
+        return [(start, "LSL", straight, [0.0, 2 * reach, 0.0])]
+    s = float(piece.turn)
+    radius = half_width + s * offset + APPROACH / 2  # as in _piece_local's corner
+    shape = "LSL" if s > 0 else "RSR"
+    exit_start = (APPROACH + half_width + s * offset, -offset + s * radius, s * np.pi / 2)
+    return [
+        (start, shape, radius, [0.0, APPROACH / 2, radius * np.pi / 2]),
+        (exit_start, "LSL", straight, [0.0, APPROACH / 2, 0.0]),
+    ]
+
+
+def _global_pose(local: tuple[float, float, float], pose: np.ndarray) -> tuple[float, float, float]:
+    xy = _to_global(np.array([local[:2]]), pose)[0]
+    return (float(xy[0]), float(xy[1]), float(pose[2] + local[2]))
+
+
+def _lane_polygon(lane: list[dict]) -> np.ndarray:
+    """The ring a lane's width either side of its centreline."""
+    poses = arclines.discretize_lane(lane, 1.0)
+    left = np.stack([-np.sin(poses[:, 2]), np.cos(poses[:, 2])], axis=1) * (LANE_WIDTH / 2)
+    return np.concatenate([poses[:, :2] - left, (poses[:, :2] + left)[::-1]])
+
+
+def _add_lanes(layout: Layout, poses: list[np.ndarray]) -> None:
+    """Every route lane, both directions, one ``lane`` per piece (a junction piece's: a
+    ``lane_connector``), each continued by the next piece's."""
+    centres = [LANE_WIDTH * (layout.lanes - k - 0.5) for k in range(layout.lanes)]
+    for offset, backward in [(c, False) for c in centres] + [(-c, True) for c in centres]:
+        chain = []
+        for piece, pose in zip(layout.pieces, poses, strict=False):
+            lane = [
+                arclines.make_arcline(_global_pose(start, pose), shape, radius, lengths)
+                for start, shape, radius, lengths in _piece_arclines(
+                    piece, offset, layout.half_width
+                )
+            ]
+            chain.append((lane, piece.kind == "junction"))
+        if backward:
+            chain = [(arclines.reverse(lane), junction) for lane, junction in reversed(chain)]
+        first = len(layout.map.lanes)
+        for k, (lane, junction) in enumerate(chain):
+            after = [first + k + 1] if k + 1 < len(chain) else []
+            layout.map.lanes.append(LaneGeometry(lane, _lane_polygon(lane), junction, after))
+
+
 def _poses(pieces: list[Piece], start: np.ndarray, half_width: float) -> list[np.ndarray]:
     poses = [start]
     for piece in pieces:
@@ -268,6 +331,7 @@ def build_layout(rng: np.random.Generator, lanes: int, route_length: float) -> L
         sidewalks=[path(half_width + 1.6), path(-(half_width + 1.6))],
     )
     _add_map(layout, poses)
+    _add_lanes(layout, poses)
     return layout
 
 
@@ -323,3 +387,6 @@ def _add_map(layout: Layout, poses: list[np.ndarray]) -> None:
             for a, b in (([lo, -o], [hi, -o]), ([hi, o], [lo, o])):
                 line = _line(np.array(a), np.array(b))
                 layout.cross_lanes.append(resample(_to_global(line, side_pose)))
+                yaw = 0.0 if b[0] > a[0] else np.pi
+                lane = [arclines.straight(_global_pose((*a, yaw), side_pose), hi - lo)]
+                layout.map.lanes.append(LaneGeometry(lane, _lane_polygon(lane)))

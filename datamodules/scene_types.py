@@ -55,6 +55,18 @@ class CanPose:
 
 
 @dataclass
+class LaneGeometry:
+    """One lane in its direction of travel: the expansion's ``lane`` (or, inside a junction,
+    ``lane_connector``) with its centreline as ``arcline_path_3`` records
+    (:mod:`datamodules.arclines`) and the lanes that continue it."""
+
+    arclines: list[dict]
+    polygon: np.ndarray  # [K, 2] exterior ring, the lane's width either side of the centreline
+    connector: bool = False
+    outgoing: list[int] = field(default_factory=list)  # indices into ``MapGeometry.lanes``
+
+
+@dataclass
 class MapGeometry:
     """Map elements in the global frame, as the nuScenes map expansion stores them."""
 
@@ -62,6 +74,7 @@ class MapGeometry:
     lane_dividers: list[np.ndarray] = field(default_factory=list)  # each [K, 2] polyline
     road_dividers: list[np.ndarray] = field(default_factory=list)  # each [K, 2] polyline
     ped_crossings: list[np.ndarray] = field(default_factory=list)  # each [K, 2], exterior ring
+    lanes: list[LaneGeometry] = field(default_factory=list)
 
 
 @dataclass

@@ -138,8 +138,43 @@ def test_map_expansion_has_the_devkit_layers(small_dataroot: Path) -> None:
         assert all(n in nodes for p in polygons.values() for n in p["exterior_node_tokens"])
         xy = np.array([[n["x"], n["y"]] for n in doc["node"]])
         assert (xy > 0).all() and (xy < doc["canvas_edge"]).all()
+        lanes = [*doc["lane"], *doc["lane_connector"]]
+        assert doc["lane"] and all(lane["polygon_token"] in polygons for lane in lanes)
+        assert set(doc["arcline_path_3"]) == {lane["token"] for lane in lanes}
+        assert all(doc["arcline_path_3"][lane["token"]] for lane in lanes)
+        for lane_token, links in doc["connectivity"].items():
+            assert all(lane_token in doc["connectivity"][o]["incoming"] for o in links["outgoing"])
     for m in t["map"]:
         assert m["category"] == "semantic_prior" and (small_dataroot / m["filename"]).is_file()
+
+
+def test_devkit_map_api_finds_the_ego_on_its_lane(small_dataroot: Path, tmp_path: Path) -> None:
+    map_api = pytest.importorskip("nuscenes.map_expansion.map_api")
+    geometry = pytest.importorskip("shapely.geometry")
+    t = _tables(small_dataroot)
+    ids = {name: {r["token"]: r for r in rows} for name, rows in t.items()}
+    for log in t["log"]:
+        # the devkit opens the four real locations only: the same file under a real name
+        maps = tmp_path / log["location"] / "maps" / "expansion"
+        maps.mkdir(parents=True)
+        src = small_dataroot / "maps" / "expansion" / f"{log['location']}.json"
+        (maps / "boston-seaport.json").write_text(src.read_text())
+        nmap = map_api.NuScenesMap(dataroot=str(maps.parent.parent), map_name="boston-seaport")
+        scene = next(s for s in t["scene"] if s["log_token"] == log["token"])
+        token = scene["first_sample_token"]
+        while token:
+            sample = ids["sample"][token]
+            lidar = next(
+                sd for sd in t["sample_data"] if sd["sample_token"] == token and sd["is_key_frame"]
+            )
+            x, y = ids["ego_pose"][lidar["ego_pose_token"]]["translation"][:2]
+            lane = nmap.get_closest_lane(x, y, radius=2.0)
+            layer = "lane" if any(r["token"] == lane for r in nmap.lane) else "lane_connector"
+            outline = nmap.extract_polygon(nmap.get(layer, lane)["polygon_token"])
+            assert outline.contains(geometry.Point(x, y))  # inside the lane's polygon
+            centre = np.array(nmap.discretize_lanes([lane], 0.1)[lane])[:, :2]
+            assert np.linalg.norm(centre - (x, y), axis=1).min() < 0.15  # the ego drives on it
+            token = sample["next"]
 
 
 def test_devkit_loads_and_walks_the_dataroot(small_dataroot: Path) -> None:
