@@ -149,6 +149,12 @@ def _piece_local(piece: Piece, offset: float, half_width: float) -> tuple[np.nda
     return _corner(start, corner, end, radius), np.array([cx, s * reach, s * np.pi / 2])
 
 
+def lane_offsets(lanes: int) -> list[float]:
+    """Lateral offsets (right positive) of the centrelines of ``lanes`` lanes of one direction
+    from the road's centre line, outermost first."""
+    return [LANE_WIDTH * (lanes - k - 0.5) for k in range(lanes)]
+
+
 def _piece_arclines(
     piece: Piece, offset: float, half_width: float
 ) -> list[tuple[tuple[float, float, float], str, float, list[float]]]:
@@ -191,7 +197,7 @@ def _lane_polygon(lane: list[dict]) -> np.ndarray:
 def _add_lanes(layout: Layout, poses: list[np.ndarray]) -> None:
     """Every route lane, both directions, one ``lane`` per piece (a junction piece's: a
     ``lane_connector``), each continued by the next piece's."""
-    centres = [LANE_WIDTH * (layout.lanes - k - 0.5) for k in range(layout.lanes)]
+    centres = lane_offsets(layout.lanes)
     for offset, backward in [(c, False) for c in centres] + [(-c, True) for c in centres]:
         chain = []
         for piece, pose in zip(layout.pieces, poses, strict=False):
@@ -319,7 +325,7 @@ def build_layout(rng: np.random.Generator, lanes: int, route_length: float) -> L
     def path(offset: float, reverse: bool = False) -> Path:
         return build_path(pieces, poses, offset, half_width, reverse)
 
-    centres = [LANE_WIDTH * (lanes - k - 0.5) for k in range(lanes)]  # outermost first
+    centres = lane_offsets(lanes)
     layout = Layout(
         lanes=lanes,
         half_width=half_width,
@@ -381,8 +387,7 @@ def _add_map(layout: Layout, poses: list[np.ndarray]) -> None:
         side_pose = np.concatenate([_to_global(centre[None], pose)[0], [pose[2] + np.pi / 2]])
         left_len = APPROACH if piece.turn == 1 else STUB
         right_len = APPROACH if piece.turn == -1 else STUB
-        for k in range(layout.lanes):
-            o = LANE_WIDTH * (layout.lanes - k - 0.5)
+        for o in lane_offsets(layout.lanes):
             lo, hi = -(hw + right_len), hw + left_len
             for a, b in (([lo, -o], [hi, -o]), ([hi, o], [lo, o])):
                 line = _line(np.array(a), np.array(b))
