@@ -18,11 +18,12 @@ import math
 import numpy as np
 
 Arcline = dict  # {"start_pose", "end_pose", "shape", "radius", "segment_length"}
+Pose = tuple[float, float, float]  # x, y, yaw (rad, counter-clockwise from global +x)
 STRAIGHT_RADIUS = 999.0  # any positive radius: a straight-only path has zero-length arcs
 _SIGNS = {"L": 1.0, "S": 0.0, "R": -1.0}
 
 
-def _advance(pose: tuple[float, float, float], curvature: float, length: float):
+def _advance(pose: Pose, curvature: float, length: float) -> Pose:
     """The pose ``length`` metres on from ``pose`` along constant ``curvature`` (1/m)."""
     x, y, yaw = pose
     turn = curvature * length
@@ -42,9 +43,7 @@ def _curvatures(arcline: Arcline) -> list[float]:
     return [_SIGNS[c] / arcline["radius"] for c in arcline["shape"]]
 
 
-def make_arcline(
-    start: tuple[float, float, float], shape: str, radius: float, lengths: list[float]
-) -> Arcline:
+def make_arcline(start: Pose, shape: str, radius: float, lengths: list[float]) -> Arcline:
     """One ``arcline_path_3`` record, its ``end_pose`` computed."""
     if len(shape) != 3 or any(c not in _SIGNS for c in shape) or shape[0] == "S" or shape[2] == "S":
         raise ValueError(
@@ -64,19 +63,20 @@ def make_arcline(
     return record
 
 
-def straight(start: tuple[float, float, float], length: float) -> Arcline:
+def straight(start: Pose, length: float) -> Arcline:
     return make_arcline(start, "LSL", STRAIGHT_RADIUS, [0.0, length, 0.0])
 
 
-def pose_at(arcline: Arcline, distance: float) -> tuple[float, float, float]:
+def pose_at(arcline: Arcline, distance: float) -> Pose:
     """The pose ``distance`` metres along one arcline (clamped to its length)."""
-    pose = tuple(float(v) for v in arcline["start_pose"])
+    x, y, yaw = (float(v) for v in arcline["start_pose"])
+    pose: Pose = (x, y, yaw)
     left = min(max(distance, 0.0), sum(arcline["segment_length"]))
     for curvature, length in zip(_curvatures(arcline), arcline["segment_length"], strict=True):
         step = min(left, length)
-        pose = _advance(pose, curvature, step)  # type: ignore[arg-type]
+        pose = _advance(pose, curvature, step)
         left -= step
-    return pose  # type: ignore[return-value]
+    return pose
 
 
 def reverse(lane: list[Arcline]) -> list[Arcline]:

@@ -157,7 +157,7 @@ def lane_offsets(lanes: int) -> list[float]:
 
 def _piece_arclines(
     piece: Piece, offset: float, half_width: float
-) -> list[tuple[tuple[float, float, float], str, float, list[float]]]:
+) -> list[tuple[arclines.Pose, str, float, list[float]]]:
     """The path at lateral ``offset`` through one piece as arclines (start pose, shape, radius,
     segment lengths) in the piece's local frame: the closed form of :func:`_piece_local`."""
     start = (0.0, -offset, 0.0)
@@ -182,7 +182,7 @@ def _piece_arclines(
     ]
 
 
-def _global_pose(local: tuple[float, float, float], pose: np.ndarray) -> tuple[float, float, float]:
+def _global_pose(local: arclines.Pose, pose: np.ndarray) -> arclines.Pose:
     xy = _to_global(np.array([local[:2]]), pose)[0]
     return (float(xy[0]), float(xy[1]), float(pose[2] + local[2]))
 
