@@ -95,10 +95,6 @@ def reverse(lane: list[Arcline]) -> list[Arcline]:
     return out
 
 
-def lane_length(lane: list[Arcline]) -> float:
-    return float(sum(sum(a["segment_length"]) for a in lane))
-
-
 def discretize_lane(lane: list[Arcline], resolution: float) -> np.ndarray:
     """Poses ``[K, 3]`` along a lane, every arcline from its start to its end at most
     ``resolution`` metres apart (each arcline's end repeated as the next one's start, as the

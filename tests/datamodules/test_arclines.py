@@ -40,7 +40,11 @@ def test_a_reversed_lane_is_the_same_curve_driven_backwards():
     bwd = arclines.discretize_lane(back, 0.25)[:, :2]
     gaps = np.linalg.norm(bwd[:, None] - fwd[None], axis=-1).min(axis=1)
     assert gaps.max() < 0.13  # every backward point on the forward curve, within half a step
-    assert arclines.lane_length(back) == pytest.approx(arclines.lane_length(lane))
+
+    def length(arcs):
+        return sum(sum(a["segment_length"]) for a in arcs)
+
+    assert length(back) == pytest.approx(length(lane))
 
 
 @pytest.mark.parametrize("shape", ["SLS", "LS", "XSL"])
