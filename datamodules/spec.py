@@ -47,6 +47,16 @@ map vectors, ``Hb x Wb`` the BEV grid)::
     prev_lidar2img    float32 [B, T, N, 4, 4]   their lidar2img (previous lidar frame -> pixels)
     prev2lidar        float32 [B, T, 4, 4]      previous lidar frames -> this sample's lidar frame
     prev_valid        bool    [B, T]            False for frames before the scene's first
+    ability           int64   [B]               the Bench2Drive ability whose scenario decides
+                                                the sample's next 3 s (index into ABILITIES),
+                                                ABILITY_NONE = -1 for free driving; for the
+                                                metrics only, no model may read it
+    stop_line         float32 [B, 2, 2]         the next stop line on the ego's route (its two
+                                                ends, x, y, current lidar frame), zeros if none
+    stop_rule         int64   [B]               what that line demands now: STOP_RULE_NONE,
+                                                STOP_RULE_RED_LIGHT (red, or yellow the expert
+                                                stops for), STOP_RULE_STOP_SIGN (a stop sign the
+                                                ego has not yet come to a stop at)
     scene_index       int64   [B]               index of the scene in the dataset
     frame_index       int64   [B]               index of the sample within its scene
     timestamp         int64   [B]               microseconds, as nuScenes
@@ -122,6 +132,18 @@ EGO_STATUS_FIELDS: tuple[str, ...] = ("speed", "accel_long", "accel_lat", "yaw_r
 COMMAND_RIGHT, COMMAND_LEFT, COMMAND_FORWARD = 0, 1, 2
 COMMAND_NAMES: tuple[str, ...] = ("RIGHT", "LEFT", "FORWARD")
 COMMAND_THRESHOLD_M = 2.0
+
+# Bench2Drive's five abilities (tools/ability_benchmark.py), in its order.
+ABILITIES: tuple[str, ...] = (
+    "merging",
+    "overtaking",
+    "emergency_brake",
+    "give_way",
+    "traffic_signs",
+)
+ABILITY_NONE = -1  # free driving: no scenario decides the sample's future
+STOP_RULE_NONE, STOP_RULE_RED_LIGHT, STOP_RULE_STOP_SIGN = 0, 1, 2
+STOP_RULE_NAMES: tuple[str, ...] = ("none", "red_light", "stop_sign")
 
 KEYFRAME_HZ = 2.0
 SAMPLES_PER_SCENE = 40  # 20 s at 2 Hz
