@@ -4,6 +4,12 @@ Every model is judged on detection, tracking, map, motion and planning; occupanc
 model predicts it (UniAD-mini, whose ``module_names`` has ``"occ"``; VAD-mini has none). A model
 may instead list its tasks in a ``metric_tasks`` attribute. The BEV grid is the model's ``grid``
 when it has one.
+
+The planning task also holds the scenario metrics: planning per Bench2Drive ability
+(:mod:`~ma2t_pl.metrics.abilities`, ``plan_l2_at_avg/<ability>``, ``plan_col_at_avg/<ability>``)
+and the plan's stop-line violations (:mod:`~ma2t_pl.metrics.rules`,
+``plan_rule_violation/red_light``, ``.../stop_sign``). They read the batch's ``ability``,
+``stop_line`` and ``stop_rule`` and report nothing on data without them (real nuScenes).
 """
 
 from __future__ import annotations
@@ -15,11 +21,13 @@ from torch import nn
 from torchmetrics import Metric, MetricCollection
 
 from datamodules import spec
+from ma2t_pl.metrics.abilities import AbilityPlanningMetric
 from ma2t_pl.metrics.detection import DetectionMAP
 from ma2t_pl.metrics.map_iou import MapIoU
 from ma2t_pl.metrics.motion import MotionMetric
 from ma2t_pl.metrics.occupancy import OccupancyIoU
 from ma2t_pl.metrics.planning import Convention, PlanningMetric
+from ma2t_pl.metrics.rules import RuleViolationMetric
 from ma2t_pl.metrics.tracking import TrackingAMOTA
 
 TASKS: tuple[str, ...] = ("detection", "tracking", "map", "motion", "occupancy", "planning")
@@ -55,6 +63,9 @@ def task_metrics(
         "planning": lambda: PlanningMetric(planning_convention),
     }
     metrics: dict[str, Metric] = {t: factories[t]() for t in TASKS if t in tasks}
+    if "planning" in metrics:
+        metrics["planning_abilities"] = AbilityPlanningMetric(planning_convention)
+        metrics["planning_rules"] = RuleViolationMetric()
     # Compute groups would share states between metrics that merely look alike (detection and
     # tracking store the same rows but must not be merged silently), so they stay off.
     return MetricCollection(metrics, prefix=prefix, compute_groups=False)

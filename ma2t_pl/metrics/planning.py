@@ -21,6 +21,7 @@ Unlike ST-P3, steps where the expert itself collides are not excluded.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import torch
@@ -110,6 +111,31 @@ def plan_collisions(
     return hit.any(dim=1)
 
 
+def plan_step_errors(
+    outputs: Mapping[str, Any], batch: Mapping[str, Any]
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Per sample and step ``[B, T]``: the L2 error (m), the ego-box collision and the target mask.
+
+    Reads ``outputs["plan_traj"]`` and the batch's ego future and agent fields (checked).
+    """
+
+    t = spec.PLAN_STEPS
+    plan = field(outputs, "plan_traj", "outputs", (None, t, 2)).float()
+    gt = field(batch, "ego_fut_traj", "batch", (None, t, 2)).float()
+    mask = field(batch, "ego_fut_mask", "batch", (None, t)) > 0.5
+    boxes = field(batch, "gt_boxes", "batch", (None, None, 9)).float()
+    agent_mask = field(batch, "agent_mask", "batch", (None, None)).bool()
+    fut_xy = field(batch, "agent_fut_traj", "batch", (None, None, None, 2)).float()
+    fut_yaw = field(batch, "agent_fut_yaw", "batch", (None, None, None)).float()
+    fut_mask = field(batch, "agent_fut_mask", "batch", (None, None, None)) > 0.5
+    same_batch(plan, gt, mask, boxes, agent_mask, fut_xy, fut_yaw, fut_mask)
+    if fut_xy.shape[2] < t:
+        raise ValueError(f"batch['agent_fut_traj'] needs at least {t} future steps")
+    valid = fut_mask[:, :, :t] & agent_mask[:, :, None]
+    hits = plan_collisions(plan, fut_xy[:, :, :t], fut_yaw[:, :, :t], boxes[..., 3:5], valid)
+    return plan_l2_errors(plan, gt), hits, mask
+
+
 def planning_summary(
     l2_sum: Tensor, collision_sum: Tensor, count: Tensor, convention: Convention = "at"
 ) -> dict[str, Tensor]:
@@ -168,22 +194,8 @@ class PlanningMetric(Metric):
         self.add_state("count", default=zeros.clone(), dist_reduce_fx="sum")
 
     def update(self, outputs: dict[str, Any], batch: dict[str, Any]) -> None:
-        t = spec.PLAN_STEPS
-        plan = field(outputs, "plan_traj", "outputs", (None, t, 2)).float()
-        gt = field(batch, "ego_fut_traj", "batch", (None, t, 2)).float()
-        mask = field(batch, "ego_fut_mask", "batch", (None, t)) > 0.5
-        boxes = field(batch, "gt_boxes", "batch", (None, None, 9)).float()
-        agent_mask = field(batch, "agent_mask", "batch", (None, None)).bool()
-        fut_xy = field(batch, "agent_fut_traj", "batch", (None, None, None, 2)).float()
-        fut_yaw = field(batch, "agent_fut_yaw", "batch", (None, None, None)).float()
-        fut_mask = field(batch, "agent_fut_mask", "batch", (None, None, None)) > 0.5
-        same_batch(plan, gt, mask, boxes, agent_mask, fut_xy, fut_yaw, fut_mask)
-        if fut_xy.shape[2] < t:
-            raise ValueError(f"batch['agent_fut_traj'] needs at least {t} future steps")
-        valid = fut_mask[:, :, :t] & agent_mask[:, :, None]
-        hits = plan_collisions(plan, fut_xy[:, :, :t], fut_yaw[:, :, :t], boxes[..., 3:5], valid)
-        l2 = torch.where(mask, plan_l2_errors(plan, gt), 0.0)
-        self.l2_sum += l2.sum(0).to(self.l2_sum.dtype)
+        l2, hits, mask = plan_step_errors(outputs, batch)
+        self.l2_sum += torch.where(mask, l2, 0.0).sum(0).to(self.l2_sum.dtype)
         self.collision_sum += (hits & mask).sum(0).to(self.collision_sum.dtype)
         self.count += mask.sum(0).to(self.count.dtype)
 

@@ -37,6 +37,10 @@ def _dataset(n: int = 7) -> list[tuple[dict, dict]]:
         batch["agent_fut_mask"][0, :, 8:] = float(k % 3 != 0)
         batch["ego_fut_traj"][0, :, 1] = torch.arange(1.0, 7.0) * 2
         batch["ego_fut_mask"][0, 5] = float(k % 2)
+        # scenario fields: abilities -1 / 0 / 1 and the three stop rules, a stop line 7 m ahead
+        batch["ability"] = torch.tensor([k % 3 - 1])
+        batch["stop_rule"] = torch.tensor([k % 3])
+        batch["stop_line"] = torch.tensor([[[-3.0, 7.0], [3.0, 7.0]]])
         batch["map_masks"] = (torch.rand(1, 3, hb, wb, generator=g) > 0.7).float()
         batch["occ_future"] = (torch.rand(1, 5, hb, wb, generator=g) > 0.8).float()
         out = make_outputs(1, 6)
@@ -87,4 +91,6 @@ def test_two_process_values_equal_single_process():
     expected = _values(_dataset())
     assert 0 < expected["det_map"] < 1 and 0 < expected["track_amota"] <= 1  # a non-trivial case
     assert expected["motion_matched"] > 0
+    assert {"plan_l2_at_avg/free", "plan_col_upto_avg/overtaking"} <= set(expected)
+    assert "plan_rule_violation/stop_sign" in expected and "plan_l2_at_avg/give_way" not in expected
     mp.spawn(_worker, args=(_free_port(), expected), nprocs=2, join=True)
