@@ -6,11 +6,17 @@ cos yaw, vx, vy]``; boxes as the contract gives them are ``[x, y, z, w, l, h, ya
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, BEVGrid
+
+# Where a model reads ``batch["ego_status"]``: see :func:`checked_ego_status`.
+EgoStatus = Literal["planner", "bev", "none"]
+EGO_STATUS_OPTIONS: tuple[str, ...] = get_args(EgoStatus)
 
 
 def standardise(x: Tensor) -> Tensor:
@@ -252,7 +258,8 @@ def kinematic_prior(ego_status: Tensor, steps: int) -> Tensor:
     moves the distance covered at ``max(speed + accel_long * t, 0)`` along the heading at the
     step's midpoint (positive yaw rate turns left, toward -x). With the CAN bus status this
     rollout alone is 0.14 m off at 1 s on the default val split (constant speed: 0.46 m), so the
-    planners learn a residual on it instead of the whole trajectory.
+    planners learn a residual on it instead of the whole trajectory (with
+    ``ego_status="planner"``, :func:`checked_ego_status`).
     """
 
     dt = 1.0 / KEYFRAME_HZ
@@ -266,6 +273,36 @@ def kinematic_prior(ego_status: Tensor, steps: int) -> Tensor:
     heading = torch.pi / 2 + yaw_rate * (ends[:, :-1] + 0.5 * dt)  # [B, T]
     step = torch.stack([heading.cos(), heading.sin()], dim=-1) * step_length.unsqueeze(-1)
     return step.cumsum(dim=1)
+
+
+def checked_ego_status(value: str, model: str) -> str:
+    """A model's ``ego_status`` option, after checking it is one of EGO_STATUS_OPTIONS.
+
+    * ``"planner"``: the planner reads the ego status (an embedding added to its ego query, and
+      the :func:`kinematic_prior` its plan is a residual on; UniAD-mini's Motion also
+      extrapolates the ego query at the ego's speed).
+    * ``"bev"``: an MLP of the ego status is added to every cell of the current frame's BEV
+      (:func:`add_ego_status_to_bev`), as BEVFormer adds its CAN bus MLP to every BEV query
+      (official UniAD and VAD, ``use_can_bus=True``); no head reads the ego status itself.
+    * ``"none"``: the ego status is not read at all.
+
+    Li et al. (Is Ego Status All You Need, CVPR 2024) found that planner-side ego status lets a
+    planner ignore its cameras; ``"bev"`` and ``"none"`` close that shortcut.
+    """
+
+    if value not in EGO_STATUS_OPTIONS:
+        allowed = ", ".join(repr(v) for v in EGO_STATUS_OPTIONS)
+        raise ValueError(f"{model}: ego_status must be one of {allowed}, got {value!r}")
+    return value
+
+
+def add_ego_status_to_bev(embed: nn.Module | None, bev: Tensor, ego_status: Tensor) -> Tensor:
+    """``bev [B, D, r, c]`` plus ``embed(ego_status) [B, D]`` at every cell; unchanged when
+    ``embed`` is None (BEVFormer's ``bev_queries + can_bus_mlp(can_bus)``)."""
+
+    if embed is None:
+        return bev
+    return bev + embed(ego_status.to(bev.dtype))[:, :, None, None]
 
 
 def checked_command(command: Tensor) -> Tensor:

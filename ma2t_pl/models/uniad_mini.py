@@ -38,10 +38,13 @@ from ma2t_pl.models.heatmap import (
 from ma2t_pl.models.layers import (
     CrossAttention,
     DenseHead,
+    EgoStatus,
     MotionDecoder,
     QueryDecoder,
+    add_ego_status_to_bev,
     bev_tokens,
     checked_command,
+    checked_ego_status,
     decode_boxes,
     kinematic_prior,
     mlp,
@@ -94,6 +97,15 @@ class UniADMini(EndToEndModel):
       ``ego_status`` (:func:`~ma2t_pl.models.layers.kinematic_prior`);
       masked L2 plus UniAD's three-margin collision term.
 
+    ``ego_status`` says where ``batch['ego_status']`` enters
+    (:func:`~ma2t_pl.models.layers.checked_ego_status`):
+    ``"planner"`` (default) as above; ``"bev"`` as official UniAD does it, an MLP of it added to
+    every cell of this frame's BEV (after the BEV encoder, before the temporal fusion and every
+    head; the history frames' BEV gets none, the batch has no ego status of theirs), with no
+    ego-status embedding, the plan the cumulative offsets from zero and the ego query of Motion
+    at zero velocity; ``"none"`` the same without the BEV MLP. Li et al. (CVPR 2024) found that
+    ego status in the planner lets it ignore its cameras.
+
     ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;
     needs ``data.history: T``) into this frame's before every head, as UniAD's and VAD's temporal
     BEV does: one frame shows where agents are, several how fast they move. ``image_stride=4``
@@ -133,8 +145,10 @@ class UniADMini(EndToEndModel):
         occ_stride: int = 1,
         dense_velocity: bool = False,
         dense_offset: bool = False,
+        ego_status: EgoStatus = "planner",
     ) -> None:
         super().__init__()
+        self.ego_status = checked_ego_status(ego_status, type(self).__name__)
         if occ_stride < 1 or bev_size[0] % occ_stride or bev_size[1] % occ_stride:
             raise ValueError(
                 f"UniADMini: occ_stride must be >= 1 and divide bev_size {tuple(bev_size)}, "
@@ -147,6 +161,10 @@ class UniADMini(EndToEndModel):
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
         self.history_bev, self.temporal_fusion = temporal_parts(
             grid, dim, history, type(self).__name__
+        )
+        # the ego status in the BEV (BEVFormer's can_bus MLP), only with ego_status="bev"
+        self.bev_ego_status_embed = (
+            mlp(len(EGO_STATUS_FIELDS), dim, dim) if ego_status == "bev" else None
         )
         # track
         classes = len(DETECTION_CLASSES)
@@ -169,7 +187,9 @@ class UniADMini(EndToEndModel):
         self.occ_head = DenseHead(dim, 1, grid.shape)
         # plan
         self.command_embed = nn.Embedding(3, dim)
-        self.ego_status_embed = mlp(len(EGO_STATUS_FIELDS), dim, dim)
+        self.ego_status_embed = (
+            mlp(len(EGO_STATUS_FIELDS), dim, dim) if ego_status == "planner" else None
+        )
         self.plan_ego = mlp(2 * dim, dim, dim)
         self.plan_agent = mlp(dim, dim, dim)
         self.plan_agent_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
@@ -179,6 +199,7 @@ class UniADMini(EndToEndModel):
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
         bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
+        bev = add_ego_status_to_bev(self.bev_ego_status_embed, bev, batch["ego_status"])
         bev = fuse_history(
             bev, self.history_bev, self.temporal_fusion, self.backbone, self.bev, batch
         )
@@ -202,7 +223,10 @@ class UniADMini(EndToEndModel):
         # motion: the ego query sits at the lidar origin
         agents = self.inject("track_motion", standardise(track_q))
         lanes = self.inject("map_motion", standardise(lanes))
-        speed = batch["ego_status"][:, :1].to(code.dtype)
+        if self.ego_status == "planner":
+            speed = batch["ego_status"][:, :1].to(code.dtype)
+        else:  # the ego's speed reaches Motion through the BEV only, or not at all
+            speed = code.new_zeros(b, 1)
         centres = torch.cat([code[..., :2], code.new_zeros(b, 1, 2)], dim=1)
         ego_vel = torch.cat([torch.zeros_like(speed), speed], dim=-1).unsqueeze(1)
         velocities = torch.cat([code[..., 8:10], ego_vel], dim=1)
@@ -228,12 +252,16 @@ class UniADMini(EndToEndModel):
             self.command_embed(checked_command(batch["command"])).unsqueeze(1).expand_as(ego_modes)
         )
         ego = self.plan_ego(torch.cat([ego_modes, cmd], dim=-1)).amax(dim=1)
-        ego = (ego + self.ego_status_embed(batch["ego_status"])).unsqueeze(1)
+        if self.ego_status_embed is not None:
+            ego = ego + self.ego_status_embed(batch["ego_status"])
+        ego = ego.unsqueeze(1)
         agent_ctx = self.plan_agent(ctx[:, :q]).amax(dim=2)
         for agent_attn, bev_attn in zip(self.plan_agent_attn, self.plan_bev_attn, strict=True):
             ego = bev_attn(agent_attn(ego, agent_ctx), tokens)
-        residual = self.plan_head(ego.squeeze(1)).view(b, PLAN_STEPS, 2).cumsum(dim=1)
-        out["plan_traj"] = kinematic_prior(batch["ego_status"], PLAN_STEPS) + residual
+        plan = self.plan_head(ego.squeeze(1)).view(b, PLAN_STEPS, 2).cumsum(dim=1)
+        if self.ego_status == "planner":  # a residual on the ego status's rollout
+            plan = kinematic_prior(batch["ego_status"], PLAN_STEPS) + plan
+        out["plan_traj"] = plan
 
         losses: dict[str, Tensor] = {}
         if has_targets(batch, UNIAD_TARGET_KEYS, type(self).__name__):

@@ -41,10 +41,13 @@ from ma2t_pl.models.heatmap import (
 from ma2t_pl.models.layers import (
     CrossAttention,
     DenseHead,
+    EgoStatus,
     MotionDecoder,
     QueryDecoder,
+    add_ego_status_to_bev,
     bev_tokens,
     checked_command,
+    checked_ego_status,
     decode_boxes,
     grid_to_unit,
     kinematic_prior,
@@ -103,6 +106,15 @@ class VADMini(EndToEndModel):
       itself regresses the offsets from zero); ``plan_traj`` is the one of ``batch['command']``.
       Loss: L1 on the GT command's trajectory plus the collision term.
 
+    ``ego_status`` says where ``batch['ego_status']`` enters
+    (:func:`~ma2t_pl.models.layers.checked_ego_status`): ``"planner"`` (default) as above;
+    ``"bev"`` as official VAD does it (``use_can_bus=True``, ``ego_his_encoder=None``,
+    ``ego_lcf_feat_idx=None``), an MLP of it added to every cell of this frame's BEV (after the
+    BEV encoder, before the temporal fusion and every head; the history frames' BEV gets none,
+    the batch has no ego status of theirs), with the ego query the learned one alone and the
+    plans the cumulative offsets from zero; ``"none"`` the same without the BEV MLP. Li et al.
+    (CVPR 2024) found that ego status in the planner lets it ignore its cameras.
+
     ``history=T`` fuses the previous ``T`` keyframes' BEV (no gradients, aligned by ego motion;
     needs ``data.history: T``) into this frame's before every head, as UniAD's and VAD's temporal
     BEV does: one frame shows where agents are, several how fast they move. ``image_stride=4``
@@ -138,13 +150,19 @@ class VADMini(EndToEndModel):
         image_stride: int = 8,
         dense_velocity: bool = False,
         dense_offset: bool = False,
+        ego_status: EgoStatus = "planner",
     ) -> None:
         super().__init__()
+        self.ego_status = checked_ego_status(ego_status, type(self).__name__)
         self.grid = grid
         self.backbone = ImageBackbone(dim, stride=image_stride)
         self.bev = BEVEncoder(grid, dim, tuple(bev_size), tuple(heights))
         self.history_bev, self.temporal_fusion = temporal_parts(
             grid, dim, history, type(self).__name__
+        )
+        # the ego status in the BEV (BEVFormer's can_bus MLP), only with ego_status="bev"
+        self.bev_ego_status_embed = (
+            mlp(len(EGO_STATUS_FIELDS), dim, dim) if ego_status == "bev" else None
         )
         # det
         classes = len(DETECTION_CLASSES)
@@ -163,7 +181,9 @@ class VADMini(EndToEndModel):
         self.motion = MotionDecoder(dim, modes, AGENT_FUTURE_STEPS, grid, num_contexts=1)
         # plan
         self.ego_query = nn.Parameter(torch.randn(1, 1, dim) * 0.1)
-        self.ego_status_embed = mlp(len(EGO_STATUS_FIELDS), dim, dim)
+        self.ego_status_embed = (
+            mlp(len(EGO_STATUS_FIELDS), dim, dim) if ego_status == "planner" else None
+        )
         self.plan_agent = mlp(dim, dim, dim)
         self.plan_agent_attn = CrossAttention(dim)
         self.plan_map_attn = CrossAttention(dim)
@@ -172,6 +192,7 @@ class VADMini(EndToEndModel):
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
         bev = self.bev(self.backbone(img), batch["lidar2img"], tuple(img.shape[-2:]))
+        bev = add_ego_status_to_bev(self.bev_ego_status_embed, bev, batch["ego_status"])
         bev = fuse_history(
             bev, self.history_bev, self.temporal_fusion, self.backbone, self.bev, batch
         )
@@ -201,14 +222,16 @@ class VADMini(EndToEndModel):
         out["motion_scores"] = mode_scores
 
         motion_ctx = self.inject("motion", standardise(mode_q))
-        ego = self.ego_query.expand(b, -1, -1) + self.ego_status_embed(
-            batch["ego_status"]
-        ).unsqueeze(1)
+        ego = self.ego_query.expand(b, -1, -1)
+        if self.ego_status_embed is not None:
+            ego = ego + self.ego_status_embed(batch["ego_status"]).unsqueeze(1)
         ego = self.plan_agent_attn(ego, self.plan_agent(motion_ctx).amax(dim=2))
         ego = self.plan_map_attn(ego, map_ctx)
         ego = self.inject("plan", standardise(ego))
-        residual = self.plan_head(ego.squeeze(1)).view(b, len(COMMAND_NAMES), PLAN_STEPS, 2)
-        plans = kinematic_prior(batch["ego_status"], PLAN_STEPS).unsqueeze(1) + residual.cumsum(2)
+        offsets = self.plan_head(ego.squeeze(1)).view(b, len(COMMAND_NAMES), PLAN_STEPS, 2)
+        plans = offsets.cumsum(2)
+        if self.ego_status == "planner":  # a residual on the ego status's rollout
+            plans = kinematic_prior(batch["ego_status"], PLAN_STEPS).unsqueeze(1) + plans
         out["plan_trajs_per_command"] = plans
         out["plan_traj"] = plans[
             torch.arange(b, device=plans.device), checked_command(batch["command"])
