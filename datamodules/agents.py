@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datamodules.roads import PATH_EXTENSION, PATH_STEP, Path
+from datamodules.traffic_control import RED, STOP_SIGN, StopControl, StopRules
 
 VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
 LOOKAHEAD_POINTS = 24
@@ -32,6 +33,11 @@ CORRIDOR_BASE = 8.0  # m
 CORRIDOR_PER_SPEED = 3.0  # s
 CORRIDOR_MARGIN = 0.35  # m either side
 CORRIDOR_OVERLAP = 3.0  # m
+BRAKE_LIGHT_DECEL = 1.0  # m/s^2: rear lamps light above this deceleration and at a standstill
+# the ego's future is bound by an obstacle when it cuts the ego's free-road acceleration by this
+BINDING_ACCEL = 0.3  # m/s^2
+PEDESTRIAN_STEP = 1.0  # m ahead of a walker that must be free of vehicles
+PEDESTRIAN_GAP_TIME = 1.5  # s: a walker waits for a vehicle this close in time
 
 
 def idm_desired_gap(speed: np.ndarray, lead_speed: np.ndarray) -> np.ndarray:
@@ -77,6 +83,7 @@ class Actor:
     trigger: tuple[np.ndarray, float] | None = None  # pedestrians: start when ego within radius
     static_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x, y, yaw
     parked: bool = False
+    ignores_signals: bool = False  # runs red lights and stop signs (a scenario's violator)
 
 
 @dataclass
@@ -89,9 +96,21 @@ class ActorState:
 
 
 class Simulation:
-    """Steps a fixed set of actors; actor 0 is the ego (a vehicle)."""
+    """Steps a fixed set of actors; actor 0 is the ego (a vehicle).
 
-    def __init__(self, actors: list[Actor]) -> None:
+    ``controls`` are the junctions' stop lines, which every vehicle obeys by
+    :class:`~datamodules.traffic_control.StopRules` (``cross_paths``: the crossroad traffic a
+    stop sign yields to, by junction). After each step ``ego_cause`` names what bound the
+    ego's acceleration (a tag such as ``"red_light"``, ``"pedestrian"``, ``"lead_braking"``;
+    ``""`` on a free road) and ``accel`` holds every actor's acceleration.
+    """
+
+    def __init__(
+        self,
+        actors: list[Actor],
+        controls: list[StopControl] | None = None,
+        cross_paths: dict[int, list[int]] | None = None,
+    ) -> None:
         if not actors or actors[0].kind != VEHICLE:
             raise ValueError("Simulation needs the ego vehicle as actor 0")
         self.actors = actors
@@ -124,6 +143,12 @@ class Simulation:
         self.vehicles = np.flatnonzero(self.kind == VEHICLE)
         self.walkers = np.flatnonzero(self.kind == PEDESTRIAN)
         self.time = 0.0
+        self.controls = list(controls or [])
+        vehicle_paths = [a.path if a.kind == VEHICLE else None for a in actors]
+        ignores = np.array([a.ignores_signals for a in actors])
+        self.rules = StopRules(self.controls, vehicle_paths, ignores, dict(cross_paths or {}))
+        self.accel = np.zeros(len(actors))
+        self.ego_cause = ""
 
     def _lookup(self, rows: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position, heading and speed limit on path ``rows`` at arc length ``s`` (broadcast)."""
@@ -178,10 +203,33 @@ class Simulation:
         blocker[vi[lead]] = j[lead]
         return best, lead_v, blocker
 
+    def brake_lights(self) -> np.ndarray:
+        """Per actor: rear lamps lit (a moving-type vehicle braking or standing)."""
+        vehicle = (self.kind == VEHICLE) & (self.path_index >= 0)
+        return vehicle & ((self.accel < -BRAKE_LIGHT_DECEL) | (self.v < 0.1))
+
+    def ego_line(self, reach: float = 60.0) -> tuple[int, bool]:
+        """The next stop line ahead of the ego within ``reach`` metres (index into
+        ``controls``, -1 if none) and whether it demands a stop now."""
+        gap, stop = self.rules.demands(self.time, self.s, self.v, self.front)
+        rows = np.flatnonzero((self.rules.actor == 0) & (gap > -0.5) & (gap < reach))
+        if len(rows) == 0:
+            return -1, False
+        r = rows[np.argmin(gap[rows])]
+        return int(self.rules.control[r]), bool(stop[r])
+
     def step(self, dt: float, ego_xy: np.ndarray) -> None:
         st = self.state()
         veh = self.vehicles
-        gap, lead_v, _ = self.obstacles(st)
+        gap, lead_v, blocker = self.obstacles(st)
+        line_gap, line_stop = self.rules.demands(self.time, self.s, self.v, self.front)
+        slot = np.full(len(self.actors), -1)
+        slot[veh] = np.arange(len(veh))
+        line_of = np.full(len(veh), -1)
+        for r in np.flatnonzero(line_stop):
+            n = slot[self.rules.actor[r]]
+            if line_gap[r] < gap[n]:
+                gap[n], lead_v[n], blocker[n], line_of[n] = line_gap[r], 0.0, -1, r
         _, _, vlim = self._lookup(self.path_index[veh], self.s[veh])
         factor = np.ones(len(veh))
         for n, i in enumerate(veh):
@@ -191,9 +239,15 @@ class Simulation:
         v_des = np.maximum(np.minimum(self.v0[veh] * factor, vlim), 0.05)
         v = self.v[veh]
         acc = idm_acceleration(v, v_des, gap, lead_v)
+        free = idm_acceleration(v[:1], v_des[:1], np.full(1, np.inf), np.zeros(1))[0]
+        self.ego_cause = ""
+        if free - acc[0] > BINDING_ACCEL or (v[0] < 0.1 and np.isfinite(gap[0])):
+            self.ego_cause = self._cause(st, int(blocker[0]), int(line_of[0]))
         new_v = np.maximum(v + acc * dt, 0.0)
+        self.accel[veh] = (new_v - v) / dt
         self.s[veh] += (v + new_v) / 2 * dt
         self.v[veh] = new_v
+        self.rules.update(dt, self.s, self.v, self.front)
         walk = self.walkers
         if len(walk):
             for i in walk[~self.started[walk]]:
@@ -202,7 +256,40 @@ class Simulation:
                     self.started[i] = True
             rows = self.path_index[walk]
             end = (self.n_pts[rows] - 1) * PATH_STEP - PATH_EXTENSION  # stop where the path ends
-            going = self.started[walk] & (self.s[walk] < end)
+            going = self.started[walk] & (self.s[walk] < end) & ~self._vehicle_ahead(st, walk)
             self.v[walk] = np.where(going, self.v0[walk], 0.0)
             self.s[walk] += self.v[walk] * dt
         self.time += dt
+
+    def _vehicle_ahead(self, st: ActorState, walk: np.ndarray) -> np.ndarray:
+        """Per walker: a vehicle fills the step ahead of it or will within
+        ``PEDESTRIAN_GAP_TIME``, so it waits instead of walking into the vehicle's side or
+        stepping out in front of it."""
+        veh = self.vehicles
+        heading = np.stack([np.cos(st.yaw[walk]), np.sin(st.yaw[walk])], axis=-1)
+        ahead = st.xy[walk] + PEDESTRIAN_STEP * heading  # [W, 2]
+        rel = ahead[:, None, :] - st.xy[veh][None]  # [W, V, 2]
+        c, s = np.cos(st.yaw[veh]), np.sin(st.yaw[veh])
+        lon = rel[..., 0] * c + rel[..., 1] * s
+        lat = -rel[..., 0] * s + rel[..., 1] * c
+        half_w, half_l = self.size[veh, 0] / 2 + 0.4, self.size[veh, 1] / 2 + 0.4
+        reach = half_l + self.v[veh] * PEDESTRIAN_GAP_TIME
+        return ((np.abs(lat) < half_w) & (lon > -half_l) & (lon < reach)).any(axis=1)
+
+    def _cause(self, st: ActorState, blocker: int, line: int) -> str:
+        """The tag of what binds the ego: a stop line (by what it shows) or an actor."""
+        if line >= 0:
+            control = self.controls[self.rules.control[line]]
+            if control.kind == STOP_SIGN:
+                return "stop_sign"
+            return "red_light" if control.state(self.time) == RED else "yellow_light"
+        if blocker < 0:
+            return "curve"
+        actor = self.actors[blocker]
+        if actor.kind == PEDESTRIAN:
+            return "pedestrian"
+        if actor.kind == STATIC:
+            return "static_obstacle"
+        if np.cos(st.yaw[blocker] - st.yaw[0]) < 0.7:
+            return "red_light_runner" if actor.ignores_signals else "crossing_vehicle"
+        return "lead_braking" if self.accel[blocker] < -BRAKE_LIGHT_DECEL else "lead_vehicle"

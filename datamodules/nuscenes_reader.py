@@ -18,8 +18,16 @@ import numpy as np
 from PIL import Image
 
 from datamodules.rig import quaternion_to_matrix
-from datamodules.spec import CAMERA_NAMES, CATEGORY_TO_DETECTION, DETECTION_CLASSES, LIDAR_NAME
-from datamodules.targets import FrameBoxes, SceneInputs, box_velocity, yaw_of
+from datamodules.spec import (
+    ABILITIES,
+    ABILITY_NONE,
+    CAMERA_NAMES,
+    CATEGORY_TO_DETECTION,
+    DETECTION_CLASSES,
+    LIDAR_NAME,
+    STOP_RULE_NAMES,
+)
+from datamodules.targets import FrameBoxes, ScenarioLabels, SceneInputs, box_velocity, yaw_of
 
 
 class DatasetFormatError(ValueError):
@@ -27,6 +35,68 @@ class DatasetFormatError(ValueError):
 
 
 CAN_FIELDS = ("utime", "vel", "accel", "rotation_rate")
+SYNTHETIC_EXPANSION_VERSION = "1.0"
+SCENARIO_FIELDS = ("sample_token", "ability", "stop_line", "stop_rule")
+
+
+def synthetic_file(dataroot: str | Path, scene_name: str) -> Path:
+    """Where the synthetic expansion keeps a scene's scenario record (per-sample ability,
+    cause tags, light states, the next stop line and what it demands)."""
+    return Path(dataroot) / "synthetic" / f"{scene_name}.json"
+
+
+def load_scenario_labels(path: Path, sample_tokens: list[str]) -> ScenarioLabels:
+    """The per-sample labels of a synthetic expansion file, in ``sample_tokens`` order."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetFormatError(
+            f"synthetic expansion {str(path)!r} is not valid JSON: {err}"
+        ) from err
+    samples = doc.get("samples") if isinstance(doc, dict) else None
+    if not isinstance(samples, list):
+        raise DatasetFormatError(f"synthetic expansion {str(path)!r} needs a 'samples' list")
+    by_token = {}
+    for i, rec in enumerate(samples):
+        missing = [f for f in SCENARIO_FIELDS if not isinstance(rec, dict) or f not in rec]
+        if missing:
+            raise DatasetFormatError(
+                f"synthetic expansion {str(path)!r}, sample {i}: missing field(s) {', '.join(missing)}"
+            )
+        by_token[rec["sample_token"]] = (i, rec)
+    n = len(sample_tokens)
+    labels = ScenarioLabels(
+        ability=np.full(n, ABILITY_NONE, np.int64),
+        stop_line=np.zeros((n, 2, 2)),
+        has_line=np.zeros(n, bool),
+        stop_rule=np.zeros(n, np.int64),
+    )
+    for k, tok in enumerate(sample_tokens):
+        if tok not in by_token:
+            raise DatasetFormatError(
+                f"synthetic expansion {str(path)!r} has no record of sample {tok!r}"
+            )
+        i, rec = by_token[tok]
+        where = f"synthetic expansion {str(path)!r}, sample {i}"
+        if rec["ability"] not in ("", *ABILITIES):
+            raise DatasetFormatError(
+                f"{where}: ability must be '' or one of {', '.join(ABILITIES)}, got {rec['ability']!r}"
+            )
+        if rec["stop_rule"] not in STOP_RULE_NAMES:
+            raise DatasetFormatError(
+                f"{where}: stop_rule must be one of {', '.join(STOP_RULE_NAMES)}, got {rec['stop_rule']!r}"
+            )
+        labels.ability[k] = ABILITIES.index(rec["ability"]) if rec["ability"] else ABILITY_NONE
+        labels.stop_rule[k] = STOP_RULE_NAMES.index(rec["stop_rule"])
+        if rec["stop_line"] is not None:
+            try:
+                line = np.asarray(rec["stop_line"], dtype=np.float64).reshape(2, 2)
+            except (TypeError, ValueError) as err:
+                raise DatasetFormatError(
+                    f"{where}: stop_line must be null or two (x, y) points ({err})"
+                ) from err
+            labels.stop_line[k], labels.has_line[k] = line, True
+    return labels
 
 
 def can_bus_file(dataroot: str | Path, scene_name: str) -> Path:
@@ -307,7 +377,15 @@ class NuScenesTables:
             lidar2global=np.stack([self.sensor2global(sd) for sd in lidar]),
             boxes=[self._frame_boxes(tok) for tok in tokens],
             can_bus=self.can_bus(scene_index),
+            scenario=self.scenario_labels(scene_index),
         )
+
+    def scenario_labels(self, scene_index: int) -> ScenarioLabels | None:
+        """The scene's synthetic expansion labels, None without the file (real nuScenes)."""
+        path = synthetic_file(self.dataroot, self.scenes[scene_index]["name"])
+        if not path.is_file():
+            return None
+        return load_scenario_labels(path, self.scene_samples[scene_index])
 
     def can_bus(self, scene_index: int) -> np.ndarray | None:
         """The scene's CAN bus messages (:func:`load_can_bus`), None without the expansion file

@@ -18,9 +18,13 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from datamodules.nuscenes_reader import can_bus_file
+from datamodules.nuscenes_reader import (
+    SYNTHETIC_EXPANSION_VERSION,
+    can_bus_file,
+    synthetic_file,
+)
 from datamodules.rig import SensorCalibration, camera_rig, lidar_calibration, yaw_quaternion
-from datamodules.scene_types import SceneLog
+from datamodules.scene_types import SampleScenario, SceneLog, StopLineGeometry
 from datamodules.spec import CAMERA_NAMES, CATEGORY_TO_DETECTION, DEFAULT_IMAGE_SIZE, LIDAR_NAME
 
 JPEG_QUALITY = 90
@@ -170,6 +174,8 @@ def write_dataroot(
         _write_scene(dataroot, sc, sensors, grey, tables)
         if sc.can_bus:
             write_can_bus(dataroot, sc)
+        if any(frame.scenario is not None for frame in sc.frames):
+            write_synthetic_expansion(dataroot, sc)
 
     table_dir = dataroot / version
     table_dir.mkdir(parents=True, exist_ok=True)
@@ -459,6 +465,7 @@ def _write_expansion(path: Path, sc: SceneLog) -> None:
                 ],
             }
         )
+    _write_stop_lines(sc, layers, polygon, line)
     arcline_paths, connectivity = _write_lanes(sc, layers, polygon, line)
     doc = {
         "version": "1.3",
@@ -467,6 +474,111 @@ def _write_expansion(path: Path, sc: SceneLog) -> None:
         "connectivity": connectivity,
         "canvas_edge": list(_map_bounds(sc)),
     }
+    path.write_text(json.dumps(doc))
+
+
+def traffic_light_tokens(location: str, stop_line: StopLineGeometry) -> list[str]:
+    """The ``traffic_light`` tokens of a signalised stop line's heads, in its order."""
+    return [
+        token("traffic_light", location, stop_line.token, k)
+        for k in range(len(stop_line.light_poses))
+    ]
+
+
+def _write_stop_lines(
+    sc: SceneLog,
+    layers: dict[str, list],
+    polygon: Callable[[np.ndarray], str],
+    line: Callable[[np.ndarray], tuple[str, list[str]]],
+) -> None:
+    """``stop_line`` records (a thin polygon around each line) and, for signalised ones, their
+    ``traffic_light`` records: a line from the head along the direction it faces, its pose and
+    its three lamps, as real nuScenes maps store them."""
+    for stop in sc.map.stop_lines:
+        a, b = np.asarray(stop.points, dtype=np.float64)
+        along = (b - a) / max(float(np.linalg.norm(b - a)), 1e-9)
+        normal = np.array([-along[1], along[0]]) * 0.25
+        ring = np.stack([a - normal, b - normal, b + normal, a + normal])
+        light_tokens = traffic_light_tokens(sc.location, stop)
+        for light_token, (x, y, z, yaw) in zip(light_tokens, stop.light_poses, strict=True):
+            head = np.array([x, y])
+            facing = head + np.array([np.cos(yaw), np.sin(yaw)])
+            layers["traffic_light"].append(
+                {
+                    "token": light_token,
+                    "line_token": line(np.stack([head, facing]))[0],
+                    "traffic_light_type": "VERTICAL",
+                    "from_road_block_token": "",
+                    "items": [
+                        {
+                            "color": colour,
+                            "shape": "CIRCLE",
+                            "rel_pos": {
+                                "tx": 0.0,
+                                "ty": 0.0,
+                                "tz": dz,
+                                "rx": 0.0,
+                                "ry": 0.0,
+                                "rz": 0.0,
+                            },
+                            "to_road_block_tokens": [],
+                        }
+                        for colour, dz in (("RED", 0.6), ("YELLOW", 0.0), ("GREEN", -0.6))
+                    ],
+                    "pose": {"tx": x, "ty": y, "tz": z, "rx": 0.0, "ry": 0.0, "rz": yaw},
+                }
+            )
+        layers["stop_line"].append(
+            {
+                "token": token("stop_line", sc.location, stop.token),
+                "polygon_token": polygon(ring),
+                "stop_line_type": stop.kind,
+                "ped_crossing_tokens": [],
+                "traffic_light_tokens": light_tokens,
+                "road_block_token": "",
+            }
+        )
+
+
+def write_synthetic_expansion(dataroot: Path, sc: SceneLog) -> None:
+    """``synthetic/<scene>.json``: the scene's scenarios and, per sample, what decides its next
+    3 s (ability, cause tags), the lights' states by ``traffic_light`` token, the next stop line
+    on the ego's route with what it demands, and the instances whose brake lamps are lit."""
+    lights = {stop.token: traffic_light_tokens(sc.location, stop) for stop in sc.map.stop_lines}
+    samples = []
+    for i, frame in enumerate(sc.frames):
+        info = frame.scenario or SampleScenario()
+        states = {
+            t: colour.upper()
+            for approach, colour in info.light_states.items()
+            for t in lights[approach]
+        }
+        samples.append(
+            {
+                "sample_token": token("sample", sc.name, i),
+                "ability": info.ability,
+                "tags": list(info.tags),
+                "light_states": states,
+                "stop_line": None
+                if info.stop_line is None
+                else np.round(info.stop_line, 3).tolist(),
+                "stop_rule": info.stop_rule,
+                "brake_lights": [
+                    token("instance", sc.name, a.instance_id)
+                    for a in frame.agents
+                    if a.brake_lights
+                ],
+            }
+        )
+    doc = {
+        "version": SYNTHETIC_EXPANSION_VERSION,
+        "scene_token": token("scene", sc.name),
+        "scene_name": sc.name,
+        "scenarios": list(sc.scenarios),
+        "samples": samples,
+    }
+    path = synthetic_file(dataroot, sc.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(doc))
 
 

@@ -10,6 +10,7 @@ Rays that hit nothing see the sky. Pixels are supersampled and averaged to softe
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,7 +18,7 @@ from PIL import Image, ImageDraw
 from scipy.ndimage import minimum_filter
 
 from datamodules.rig import SensorCalibration, camera_rig, yaw_matrix
-from datamodules.scene_types import AgentState, Frame, MapGeometry, SceneLog
+from datamodules.scene_types import AgentState, Frame, MapGeometry, Prop, SceneLog
 
 TEXTURE_RESOLUTION = 0.15  # metres per texel
 TEXTURE_MARGIN = 40.0
@@ -62,6 +63,27 @@ PALETTES: dict[str, list[tuple[int, int, int]]] = {
     "movable_object.barrier": [(215, 35, 35)],
 }
 DEFAULT_PALETTE = [(200, 0, 200)]
+# lamps are emissive: their colour does not depend on the sun (lit) or is a dim glass (unlit)
+LAMP_LIT: dict[str, tuple[int, int, int]] = {
+    "red": (255, 40, 30),
+    "yellow": (255, 200, 20),
+    "green": (40, 255, 110),
+    "brake": (255, 35, 30),
+}
+LAMP_UNLIT: dict[str, tuple[int, int, int]] = {
+    "red": (70, 22, 22),
+    "yellow": (70, 58, 18),
+    "green": (18, 60, 30),
+    "brake": (115, 25, 25),
+}
+# signal head face: lamp -> (z range as a share of the head's height), |y| within 0.4 width
+SIGNAL_LAMPS: dict[str, tuple[float, float]] = {
+    "red": (0.68, 0.95),
+    "yellow": (0.37, 0.63),
+    "green": (0.05, 0.32),
+}
+BRAKE_LAMP_Z = (0.3, 0.6)  # share of the vehicle's height
+NO_BRAKE_LAMPS = ("vehicle.bicycle", "vehicle.trailer")
 WINDOWED = (
     "vehicle.car",
     "vehicle.bus.rigid",
@@ -186,6 +208,8 @@ def ground_texture(
     for line in geometry.road_dividers:
         for d in (-0.18, 0.18):
             draw_marks.line(px(_offset(line, d)), fill=2, width=width(0.14))
+    for stop_line in geometry.stop_lines:
+        draw_marks.line(px(np.asarray(stop_line.points)), fill=1, width=width(0.5))
     for crossing in geometry.ped_crossings:
         edges = np.roll(crossing, -1, axis=0) - crossing
         k = int(np.argmax(np.linalg.norm(edges, axis=1)))
@@ -251,6 +275,56 @@ def _box_colours(
     return out
 
 
+def _agent_paint(agent: AgentState, body: np.ndarray):
+    """The agent's surface: body, windows and wheels, and its brake lamps on the rear face."""
+
+    def paint(local: np.ndarray, axis: np.ndarray, normal: np.ndarray):
+        albedo = _box_colours(agent, body, local, axis)
+        emissive = np.zeros(len(local), dtype=bool)
+        if agent.category.startswith("vehicle") and agent.category not in NO_BRAKE_LAMPS:
+            w, _, h = agent.size
+            z = local[:, 2] / h
+            y = np.abs(local[:, 1]) / w
+            lamp = (normal[:, 0] < -0.5) & (z > BRAKE_LAMP_Z[0]) & (z < BRAKE_LAMP_Z[1])
+            lamp &= y > 0.18
+            key = "brake"
+            if agent.brake_lights:
+                albedo[lamp], emissive = LAMP_LIT[key], lamp
+            else:
+                albedo[lamp] = LAMP_UNLIT[key]
+        return albedo, emissive
+
+    return paint
+
+
+def _prop_paint(prop: Prop):
+    """A pole, a signal head with its lit lamp, or a stop sign; faces look along +x."""
+
+    def paint(local: np.ndarray, axis: np.ndarray, normal: np.ndarray):
+        w, _, h = prop.size
+        z = local[:, 2] / h
+        y = np.abs(local[:, 1]) / w
+        face = normal[:, 0] > 0.5
+        emissive = np.zeros(len(local), dtype=bool)
+        if prop.kind == "signal_head":
+            albedo = np.broadcast_to(np.float32([28, 28, 30]), (len(local), 3)).copy()
+            for colour, (lo, hi) in SIGNAL_LAMPS.items():
+                lamp = face & (z > lo) & (z < hi) & (y < 0.4)
+                lit = colour == prop.state
+                albedo[lamp] = LAMP_LIT[colour] if lit else LAMP_UNLIT[colour]
+                if lit:
+                    emissive |= lamp
+            return albedo, emissive
+        if prop.kind == "stop_sign":
+            albedo = np.broadcast_to(np.float32([150, 150, 155]), (len(local), 3)).copy()
+            albedo[face] = (205, 25, 30)
+            albedo[face & (z > 0.4) & (z < 0.6) & (y < 0.38)] = WHITE
+            return albedo, emissive
+        return np.broadcast_to(np.float32([95, 97, 102]), (len(local), 3)).copy(), emissive
+
+    return paint
+
+
 class Renderer:
     """Renders frames of one scene for a fixed rig; ray directions are computed once."""
 
@@ -287,7 +361,10 @@ class Renderer:
         """The six camera images of ``frame`` (uint8 RGB, ``CAMERA_NAMES`` keys)."""
         rot = yaw_matrix(frame.ego_yaw)
         ego_t = np.asarray(frame.ego_translation, dtype=np.float64)
-        boxes = [_Box(agent) for agent in frame.agents]
+        boxes = [
+            _Box(a.center, a.size, a.yaw, _agent_paint(a, body_colour(a))) for a in frame.agents
+        ]
+        boxes += [_Box(p.center, p.size, p.yaw, _prop_paint(p)) for p in frame.props]
         images = {}
         for cam, (d_ego, t_cam, r_cam), sky in zip(self.rig, self.rays, self.skies, strict=True):
             origin = ego_t + rot @ t_cam
@@ -356,12 +433,13 @@ class Renderer:
         normal_local[np.arange(len(idx)), axis] = -np.sign(d[idx, axis])
         local = o + t_near[idx, None] * d[idx]
         local[:, 2] += box.half[2]
-        albedo = _box_colours(box.agent, box.body, local, axis)
+        albedo, emissive = box.paint(local, axis, normal_local)
         lt = self.lighting
         diffuse = np.clip((normal_local @ box.rotation.T) @ lt.sun, 0.0, 1.0)
         shade = (lt.ambient + (1 - lt.ambient) * diffuse)[:, None]
+        colour = np.where(emissive[:, None], albedo, albedo * shade)
         sub_img = img[r0:r1, c0:c1].reshape(-1, 3)
-        sub_img[idx] = albedo * shade
+        sub_img[idx] = colour
         sub_z[idx] = t_near[idx]
         img[r0:r1, c0:c1] = sub_img.reshape(r1 - r0, c1 - c0, 3)
         zbuf[r0:r1, c0:c1] = sub_z.reshape(r1 - r0, c1 - c0)
@@ -380,18 +458,24 @@ def _clip_to_front(pts: np.ndarray, near: float) -> np.ndarray:
 
 
 class _Box:
-    """An agent's box in the global frame, prepared for ray tests."""
+    """A box in the global frame, prepared for ray tests; ``paint(local, axis, normal)`` gives
+    the albedo of hit points (box frame, z from the bottom) and which of them glow."""
 
-    def __init__(self, agent: AgentState) -> None:
-        w, length, h = agent.size
-        self.agent = agent
-        self.centre = np.asarray(agent.center, dtype=np.float64)
-        self.rotation = yaw_matrix(agent.yaw)
+    def __init__(
+        self,
+        centre: tuple[float, float, float],
+        size: tuple[float, float, float],
+        yaw: float,
+        paint: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        w, length, h = size
+        self.paint = paint
+        self.centre = np.asarray(centre, dtype=np.float64)
+        self.rotation = yaw_matrix(yaw)
         self.half = np.array([length / 2, w / 2, h / 2])
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
         self.corners = self.centre + (signs * self.half) @ self.rotation.T
         self.radius = float(np.linalg.norm(self.half))
-        self.body = body_colour(agent)
 
 
 def render_scene(scene: SceneLog, image_size: tuple[int, int], rng: np.random.Generator) -> None:

@@ -67,6 +67,7 @@ class Piece:
     turn: int = 0  # junction: +1 left, -1 right, 0 straight
     crossing_before: bool = False  # zebra crossing before the junction square / mid-line
     crossing_after: bool = False
+    control: str = ""  # junction: "light" (signalised), "stop" (stop signs on the route), ""
 
 
 @dataclass
@@ -92,6 +93,8 @@ class Layout:
     sidewalks: list[Path]  # right and left sidewalk, in the ego direction
     cross_lanes: list[Path] = field(default_factory=list)  # through traffic on junction crossroads
     crossings: list[Crossing] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)  # each piece's start pose (x, y, yaw)
+    cross_lane_piece: list[int] = field(default_factory=list)  # the junction of each cross lane
 
 
 def _rot(h: float) -> np.ndarray:
@@ -278,12 +281,26 @@ def _rect(pose: np.ndarray, x0: float, x1: float, y0: float, y1: float) -> np.nd
     return _to_global(local, pose)
 
 
-def random_pieces(rng: np.random.Generator, route_length: float, half_width: float) -> list[Piece]:
-    """A route of about ``route_length`` metres that never turns back on itself."""
-    pieces: list[Piece] = [Piece("line", length=float(rng.uniform(25, 45)))]
+# junction control -> probability; most junctions are signalised, so that a route meets lights
+JUNCTION_CONTROLS: dict[str, float] = {"light": 0.6, "stop": 0.25, "": 0.15}
+
+
+def random_pieces(
+    rng: np.random.Generator,
+    route_length: float,
+    half_width: float,
+    junction_p: float = 0.4,
+    first_line: tuple[float, float] = (25.0, 45.0),
+) -> list[Piece]:
+    """A route of about ``route_length`` metres that never turns back on itself; ``junction_p``
+    is the chance of each piece after the first straight (``first_line`` metres) being a
+    junction."""
+    pieces: list[Piece] = [Piece("line", length=float(rng.uniform(*first_line)))]
     total, heading = pieces[0].length, 0.0
+    other = (1.0 - junction_p) / 2
+    controls = list(JUNCTION_CONTROLS)
     while total < route_length:
-        kind = rng.choice(["line", "arc", "junction"], p=[0.3, 0.3, 0.4])
+        kind = rng.choice(["line", "arc", "junction"], p=[other, other, junction_p])
         if kind == "line":
             mid = bool(rng.random() < 0.25)
             piece = Piece("line", length=float(rng.uniform(20, 60)), crossing_before=mid)
@@ -304,6 +321,7 @@ def random_pieces(rng: np.random.Generator, route_length: float, half_width: flo
                 turn=turn,
                 crossing_before=bool(rng.random() < 0.5),
                 crossing_after=bool(rng.random() < 0.3),
+                control=str(rng.choice(controls, p=list(JUNCTION_CONTROLS.values()))),
             )
             total += 2 * (APPROACH + half_width)
             heading += turn * np.pi / 2
@@ -312,10 +330,16 @@ def random_pieces(rng: np.random.Generator, route_length: float, half_width: flo
     return pieces
 
 
-def build_layout(rng: np.random.Generator, lanes: int, route_length: float) -> Layout:
+def build_layout(
+    rng: np.random.Generator,
+    lanes: int,
+    route_length: float,
+    junction_p: float = 0.4,
+    first_line: tuple[float, float] = (25.0, 45.0),
+) -> Layout:
     """Random pieces -> paths and map, placed so every map coordinate is positive."""
     half_width = lanes * LANE_WIDTH + SHOULDER
-    pieces = random_pieces(rng, route_length, half_width)
+    pieces = random_pieces(rng, route_length, half_width, junction_p, first_line)
     start = np.array([0.0, 0.0, float(rng.uniform(-np.pi, np.pi))])
     poses = _poses(pieces, start, half_width)
     corners = np.array([p[:2] for p in poses])
@@ -335,6 +359,7 @@ def build_layout(rng: np.random.Generator, lanes: int, route_length: float) -> L
         backward_lanes=[path(-c, reverse=True) for c in centres],
         shoulders=[path(half_width - 1.1), path(-(half_width - 1.1), reverse=True)],
         sidewalks=[path(half_width + 1.6), path(-(half_width + 1.6))],
+        poses=poses,
     )
     _add_map(layout, poses)
     _add_lanes(layout, poses)
@@ -358,7 +383,7 @@ def _add_crossing(layout: Layout, pose: np.ndarray, x: float) -> None:
 
 def _add_map(layout: Layout, poses: list[np.ndarray]) -> None:
     hw = layout.half_width
-    for piece, pose in zip(layout.pieces, poses, strict=False):
+    for k, (piece, pose) in enumerate(zip(layout.pieces, poses, strict=False)):
         if piece.kind in ("line", "arc"):
             spine = _to_global(_piece_local(piece, 0.0, hw)[0][::8], pose)
             if len(spine) < 2 or np.linalg.norm(spine[-1] - spine[0]) < 1e-6:
@@ -392,6 +417,7 @@ def _add_map(layout: Layout, poses: list[np.ndarray]) -> None:
             for a, b in (([lo, -o], [hi, -o]), ([hi, o], [lo, o])):
                 line = _line(np.array(a), np.array(b))
                 layout.cross_lanes.append(resample(_to_global(line, side_pose)))
+                layout.cross_lane_piece.append(k)
                 yaw = 0.0 if b[0] > a[0] else np.pi
                 lane = [arclines.straight(_global_pose((*a, yaw), side_pose), hi - lo)]
                 layout.map.lanes.append(LaneGeometry(lane, _lane_polygon(lane)))

@@ -25,6 +25,19 @@ class AgentState:
     velocity: tuple[float, float]  # global frame, m/s
     attribute: str = ""  # nuScenes attribute name, e.g. "vehicle.moving" ("" = none)
     visibility: str = "4"  # nuScenes visibility token: "1" (0-40 %) ... "4" (80-100 %)
+    brake_lights: bool = False  # lit rear lamps (vehicles braking or holding at a standstill)
+
+
+@dataclass
+class Prop:
+    """A piece of street furniture the cameras see but the annotations do not list: a traffic
+    light's pole and head, a stop sign. Rendered as a box; ``state`` is what it shows now."""
+
+    kind: str  # "pole", "signal_head" or "stop_sign"
+    center: tuple[float, float, float]  # global frame
+    size: tuple[float, float, float]  # width (across the face), depth, height
+    yaw: float  # the direction the face looks towards, global frame
+    state: str = ""  # signal heads: "green", "yellow" or "red"
 
 
 @dataclass
@@ -36,6 +49,20 @@ class Frame:
     ego_yaw: float
     agents: list[AgentState] = field(default_factory=list)
     images: dict[str, np.ndarray] | None = None  # camera name -> uint8 [H, W, 3]
+    props: list[Prop] = field(default_factory=list)
+    scenario: SampleScenario | None = None
+
+
+@dataclass
+class SampleScenario:
+    """What decides one keyframe's next 3 s, and the traffic rules in force (the synthetic
+    expansion file's per-sample record)."""
+
+    ability: str = ""  # one of spec.ABILITIES, "" for free driving
+    tags: list[str] = field(default_factory=list)  # the causes that bind the ego, e.g. "red_light"
+    light_states: dict[str, str] = field(default_factory=dict)  # traffic light token -> colour
+    stop_line: np.ndarray | None = None  # [2, 2] the next stop line on the ego's route, global
+    stop_rule: str = "none"  # one of spec.STOP_RULE_NAMES: what that line demands now
 
 
 @dataclass
@@ -75,6 +102,19 @@ class MapGeometry:
     road_dividers: list[np.ndarray] = field(default_factory=list)  # each [K, 2] polyline
     ped_crossings: list[np.ndarray] = field(default_factory=list)  # each [K, 2], exterior ring
     lanes: list[LaneGeometry] = field(default_factory=list)
+    stop_lines: list[StopLineGeometry] = field(default_factory=list)
+
+
+@dataclass
+class StopLineGeometry:
+    """A stop line across the lanes of one approach (the expansion's ``stop_line``, its polygon
+    a thin ring around ``points``) and, for a signalised one, its traffic light."""
+
+    token: str  # stable within the scene's map, e.g. "junction2-route"
+    points: np.ndarray  # [2, 2] the line's ends, global frame
+    kind: str  # "TRAFFIC_LIGHT" or "STOP_SIGN" (nuScenes stop_line_type)
+    light_poses: list[tuple[float, float, float, float]] = field(default_factory=list)
+    # ^ the signal heads of a signalised line: x, y, z, facing yaw (global)
 
 
 @dataclass
@@ -88,3 +128,4 @@ class SceneLog:
     frames: list[Frame]
     map: MapGeometry
     can_bus: list[CanPose] = field(default_factory=list)
+    scenarios: list[str] = field(default_factory=list)  # the scenario catalogue's names in use

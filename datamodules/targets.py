@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datamodules.spec import (
+    ABILITY_NONE,
     AGENT_FUTURE_STEPS,
     COMMAND_FORWARD,
     COMMAND_LEFT,
@@ -24,6 +25,7 @@ from datamodules.spec import (
     OCC_CLASSES,
     OCC_FRAMES,
     PLAN_STEPS,
+    STOP_RULE_NONE,
     BEVGrid,
 )
 
@@ -43,6 +45,16 @@ class FrameBoxes:
 
 
 @dataclass
+class ScenarioLabels:
+    """A synthetic scene's per-sample scenario labels (global frame), for the metrics only."""
+
+    ability: np.ndarray  # [S] int64 index into ABILITIES, ABILITY_NONE for free driving
+    stop_line: np.ndarray  # [S, 2, 2] the next stop line on the ego's route (global)
+    has_line: np.ndarray  # [S] bool
+    stop_rule: np.ndarray  # [S] int64 STOP_RULE_*
+
+
+@dataclass
 class SceneInputs:
     """One scene's samples in time order, everything in the global frame."""
 
@@ -51,6 +63,7 @@ class SceneInputs:
     lidar2global: np.ndarray  # [S, 4, 4]
     boxes: list[FrameBoxes]  # S entries
     can_bus: np.ndarray | None = None  # [M, 5] utime, speed, accel_long, accel_lat, yaw_rate
+    scenario: ScenarioLabels | None = None  # synthetic scenes only
 
 
 _warned_agent_overflow = False
@@ -88,6 +101,23 @@ def boxes_in_frame(boxes: FrameBoxes, global2frame: np.ndarray) -> np.ndarray:
     yaw = np.arctan2(np.sin(yaw), np.cos(yaw))
     vel = boxes.velocity @ rot[:2, :2].T
     return np.concatenate([center, boxes.size, yaw[:, None], vel], axis=1)
+
+
+def scenario_targets(scene: SceneInputs, frame: int) -> dict[str, np.ndarray]:
+    """``ability``, ``stop_line`` (current lidar frame) and ``stop_rule`` of one sample; free
+    driving with no line where the scene has no scenario labels (real nuScenes)."""
+    labels = scene.scenario
+    if labels is None or not labels.has_line[frame]:
+        line = np.zeros((2, 2), np.float32)
+    else:
+        global2lidar = np.linalg.inv(scene.lidar2global[frame])
+        pts = np.concatenate([labels.stop_line[frame], np.zeros((2, 1)), np.ones((2, 1))], axis=1)
+        line = (pts @ global2lidar.T)[:, :2].astype(np.float32)
+    return {
+        "ability": np.int64(ABILITY_NONE if labels is None else labels.ability[frame]),
+        "stop_line": line,
+        "stop_rule": np.int64(STOP_RULE_NONE if labels is None else labels.stop_rule[frame]),
+    }
 
 
 def in_grid(xy: np.ndarray, grid: BEVGrid) -> np.ndarray:

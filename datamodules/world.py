@@ -14,10 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from datamodules import scenarios
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, ActorState, Simulation
+from datamodules.collisions import box_corners, overlaps
 from datamodules.roads import PATH_EXTENSION, PATH_STEP, Layout, Path, build_layout, resample
 from datamodules.scene_types import AgentState, CanPose, Frame, SceneLog
-from datamodules.spec import EGO_LENGTH, EGO_WIDTH, KEYFRAME_HZ, SAMPLES_PER_SCENE
+from datamodules.spec import EGO_LENGTH, EGO_WIDTH, KEYFRAME_HZ, PLAN_STEPS, SAMPLES_PER_SCENE
+from datamodules.traffic_control import StopControl, junction_controls, props_at
 
 # nuScenes mean box sizes (width, length, height), metres.
 MEAN_SIZES: dict[str, tuple[float, float, float]] = {
@@ -280,6 +283,8 @@ class SceneSetup:
     layout: Layout
     actors: list[Actor]
     simulation: Simulation
+    controls: list[StopControl]
+    scenarios: list[str]  # the catalogue's scenario names placed in the scene
 
 
 def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCENE) -> SceneSetup:
@@ -292,7 +297,14 @@ def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCEN
     lanes, (v_lo, v_hi) = ROAD_TYPES[road_type]
     cruise = float(rng.uniform(v_lo, v_hi))
     duration = samples_per_scene / KEYFRAME_HZ
-    layout = build_layout(rng, lanes, route_length=cruise * duration + 160.0)
+    layout = build_layout(
+        rng,
+        lanes,
+        route_length=cruise * duration + 160.0,
+        junction_p=scenarios.JUNCTION_P,
+        first_line=scenarios.FIRST_STRAIGHT,
+    )
+    controls = junction_controls(layout, rng)
     ego_path = layout.forward_lanes[int(rng.integers(0, lanes))]
     sp = _Spawner(rng, name)
     start_speed = 0.0 if rng.random() < 0.1 else cruise * float(rng.uniform(0.5, 1.0))
@@ -309,7 +321,10 @@ def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCEN
     )
     sp.actors.append(ego)
     _populate(sp, layout, ego, cruise, duration)
-    return SceneSetup(name, road_type, lanes, layout, sp.actors, Simulation(sp.actors))
+    placed = scenarios.place(sp, layout, controls, ego, cruise, duration)
+    cross = scenarios.crossroad_actors(layout, sp.actors)
+    sim = Simulation(sp.actors, controls, cross)
+    return SceneSetup(name, road_type, lanes, layout, sp.actors, sim, controls, placed)
 
 
 def ego_frame_origin(state: ActorState) -> np.ndarray:
@@ -324,14 +339,20 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
     name, layout, sim = setup.name, setup.layout, setup.simulation
 
     steps_per_sample = round(SIM_HZ / KEYFRAME_HZ)
-    states, ego_track = [], []
-    for step in range(samples_per_scene * steps_per_sample):
+    states, ego_track, lamps, causes, lines = [], [], [], [], []
+    horizon = PLAN_STEPS * steps_per_sample  # the causes of the next 3 s label a keyframe
+    for step in range((samples_per_scene - 1) * steps_per_sample + horizon):
         st = sim.state()
-        if step % steps_per_sample == 0:
+        if step % steps_per_sample == 0 and len(states) < samples_per_scene:
             states.append(st)
-        ego_track.append(st)
+            lamps.append(sim.brake_lights())
+            lines.append(sim.ego_line())
+        if step < samples_per_scene * steps_per_sample:
+            ego_track.append(st)
         sim.step(1.0 / SIM_HZ, st.xy[0])
-    ego_track.append(sim.state())  # one more for the rates of the last message
+        causes.append(sim.ego_cause)
+        if step + 1 == samples_per_scene * steps_per_sample:
+            ego_track.append(sim.state())  # one more for the rates of the last message
 
     dist = np.stack([np.linalg.norm(st.xy - st.xy[0], axis=1) for st in states])  # [T, N]
     near = dist < ANNOTATION_RADIUS
@@ -357,22 +378,37 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
                     velocity=(speed * float(np.cos(st.yaw[i])), speed * float(np.sin(st.yaw[i]))),
                     attribute=_attribute(actor, speed),
                     visibility="4" if dist[t, i] < 30 else ("3" if dist[t, i] < 45 else "2"),
+                    brake_lights=bool(lamps[t][i]),
                 )
             )
+        time = t / KEYFRAME_HZ
+        window = causes[t * steps_per_sample : t * steps_per_sample + horizon]
         frames.append(
             Frame(
                 timestamp_us=t0 + round(t * 1e6 / KEYFRAME_HZ),
                 ego_translation=(float(origin[0]), float(origin[1]), 0.0),
                 ego_yaw=yaw,
                 agents=agents,
+                props=props_at(setup.controls, time),
+                scenario=scenarios.sample_scenario(setup.controls, time, window, lines[t]),
             )
         )
+    layout.map.stop_lines = [c.geometry() for c in setup.controls]
     turns = sum(p.kind == "junction" and p.turn != 0 for p in layout.pieces)
     description = (
         f"{setup.road_type} road, {setup.lanes} lane(s) per direction, "
-        f"{turns} junction turns on the route"
+        f"{turns} junction turns on the route; scenarios: "
+        + (", ".join(setup.scenarios) if setup.scenarios else "none")
     )
-    return SceneLog(name, name, description, frames, layout.map, can_bus(ego_track, t0))
+    return SceneLog(
+        name,
+        name,
+        description,
+        frames,
+        layout.map,
+        can_bus(ego_track, t0),
+        setup.scenarios,
+    )
 
 
 def can_bus(track: list[ActorState], t0_us: int) -> list[CanPose]:
@@ -400,3 +436,20 @@ def can_bus(track: list[ActorState], t0_us: int) -> list[CanPose]:
             )
         )
     return messages
+
+
+def expert_collisions(
+    setup: SceneSetup, steps: int, margin: float = 0.05
+) -> list[tuple[float, str]]:
+    """Run ``setup`` for ``steps`` simulation steps; every (time, instance id) at which the
+    ego's box overlaps another road user's by more than ``margin`` metres."""
+    sim, actors = setup.simulation, setup.actors
+    size = np.array([a.size for a in actors])
+    hits = []
+    for _ in range(steps):
+        st = sim.state()
+        corners = box_corners(st.xy, st.yaw, size[:, 0], size[:, 1])
+        for j in np.flatnonzero(overlaps(corners[0], corners[1:], margin)) + 1:
+            hits.append((round(sim.time, 2), actors[j].instance_id))
+        sim.step(1.0 / SIM_HZ, st.xy[0])
+    return hits
