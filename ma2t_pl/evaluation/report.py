@@ -1,13 +1,19 @@
 """Results JSON -> the paper's tables (Markdown, CSV) and PNG figures.
 
 Tables: Table I (rows: checkpoints, columns: clean and every attack, cells: planning L2 average
-in m), one table per task metric in the same layout, Table II (rows: transfer source models,
+in m), one table per task metric in the same layout (the scenario metrics' per ability and per
+stop rule where the data has them), Table II (rows: transfer source models,
 columns: target checkpoints, cells: planning L2 under the strongest transferred attack, named
 in brackets) and the sanity checks, failed ones as a warning at the top. Figures (matplotlib,
 Agg): per-sample planning L2 violins per attack and checkpoint, planning L2 over corruption
 severity, DWAA weights over training steps (``dwaa/w_<module>`` TensorBoard scalars), per-module
 training loss curves of runs with and without DWAA, and one sample's cameras and BEV clean vs
 attacked vs defended (:func:`draw_sample`, called by the runner).
+
+Units: every table names its unit in its title and prints in it. Distances are in m, rates
+(collision, miss, rule violation) in %, scores (mAP, AMOTA, IoU) as fractions 0-1. The results
+JSON (and ``metrics.csv``, and ``ma2t validate``'s logs) keep the metrics' own values: rates as
+fractions 0-1.
 """
 
 from __future__ import annotations
@@ -29,23 +35,36 @@ import torch  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from datamodules.spec import CAMERA_NAMES  # noqa: E402
+from ma2t_pl.metrics.abilities import GROUPS  # noqa: E402
 
 PLAN_METRIC = "plan_l2_at_avg"
-TASK_METRICS: tuple[tuple[str, str], ...] = (
-    ("Planning L2 1 s (m)", "plan_l2_at_1s"),
-    ("Planning L2 2 s (m)", "plan_l2_at_2s"),
-    ("Planning L2 3 s (m)", "plan_l2_at_3s"),
-    ("Planning L2 avg (m)", "plan_l2_at_avg"),
-    ("Collision rate avg (%)", "plan_col_at_avg"),
-    ("minADE (m)", "motion_min_ade"),
-    ("minFDE (m)", "motion_min_fde"),
-    ("Miss rate", "motion_miss_rate"),
-    ("Map mIoU", "map_miou"),
-    ("Occupancy IoU near", "occ_iou_near"),
-    ("Occupancy IoU far", "occ_iou_far"),
-    ("AMOTA (proxy)", "track_amota"),
-    ("Detection mAP", "det_map"),
+PERCENT = 100.0  # a fraction 0-1 printed in %
+TASK_METRICS: tuple[tuple[str, str, float], ...] = (
+    ("Planning L2 1 s (m)", "plan_l2_at_1s", 1.0),
+    ("Planning L2 2 s (m)", "plan_l2_at_2s", 1.0),
+    ("Planning L2 3 s (m)", "plan_l2_at_3s", 1.0),
+    ("Planning L2 avg (m)", "plan_l2_at_avg", 1.0),
+    ("Collision rate avg (%)", "plan_col_at_avg", PERCENT),
+    ("minADE (m)", "motion_min_ade", 1.0),
+    ("minFDE (m)", "motion_min_fde", 1.0),
+    ("Miss rate (%)", "motion_miss_rate", PERCENT),
+    ("Map mIoU (0-1)", "map_miou", 1.0),
+    ("Occupancy IoU near (0-1)", "occ_iou_near", 1.0),
+    ("Occupancy IoU far (0-1)", "occ_iou_far", 1.0),
+    ("AMOTA proxy (0-1)", "track_amota", 1.0),
+    ("Detection mAP (0-1)", "det_map", 1.0),
+    *(
+        row
+        for group in GROUPS
+        for row in (
+            (f"Planning L2 avg (m), {group}", f"plan_l2_at_avg/{group}", 1.0),
+            (f"Collision rate avg (%), {group}", f"plan_col_at_avg/{group}", PERCENT),
+        )
+    ),
+    ("Red-light violation rate (%)", "plan_rule_violation/red_light", PERCENT),
+    ("Stop-sign violation rate (%)", "plan_rule_violation/stop_sign", PERCENT),
 )
+"""(title with its unit, metric key, factor from the metric's value to the printed unit)."""
 SCORE_THRESHOLD = 0.3
 
 
@@ -59,16 +78,17 @@ def attack_labels(results: Mapping[str, Any]) -> list[str]:
 
 
 def metric_table(
-    results: Mapping[str, Any], metric: str = PLAN_METRIC
+    results: Mapping[str, Any], metric: str = PLAN_METRIC, scale: float = 1.0
 ) -> tuple[list[str], list[list[Any]]]:
-    """Header and rows of a Table I-like table of ``metric`` (None where it is missing)."""
+    """Header and rows of a Table I-like table of ``metric`` times ``scale`` (None where missing)."""
     labels = attack_labels(results)
     rows = []
     for name, model in results["models"].items():
         row: list[Any] = [name]
         for label in labels:
             entry = model["attacks"].get(label)
-            row.append(None if entry is None else entry["metrics"].get(metric))
+            value = None if entry is None else entry["metrics"].get(metric)
+            row.append(None if value is None else value * scale)
         rows.append(row)
     return ["method", *labels], rows
 
@@ -143,12 +163,12 @@ def tables_markdown(results: Mapping[str, Any]) -> str:
     if any(m.get("transfer") for m in results["models"].values()):
         parts += ["", "## Planning L2 avg (m), black box (Table II)", ""]
         parts.append(markdown(*transfer_table(results)))
-    for title, key in TASK_METRICS:
-        header, rows = metric_table(results, key)
+    for title, key, scale in TASK_METRICS:
+        header, rows = metric_table(results, key, scale)
         if all(v is None for row in rows for v in row[1:]):
             continue
         parts += ["", f"## {title}", "", markdown(header, rows)]
-    parts += ["", "## Seconds per sample", "", markdown(*timing_table(results))]
+    parts += ["", "## Seconds per sample (s)", "", markdown(*timing_table(results))]
     sanity = sanity_lines(results)
     if sanity:
         parts += ["", *[line for line in sanity if not line.startswith("> **WARNING")]]

@@ -21,6 +21,7 @@ from ma2t_pl.models import UniADMini
 from tests.fake_batch import make_batch
 
 PNG = b"\x89PNG\r\n\x1a\n"
+UNITS = {"m", "%", "0-1", "s"}  # what a table title may name as its unit
 
 
 def entry(kind: str, l2: float, ade: float = 1.0) -> dict:
@@ -120,3 +121,16 @@ def test_sample_figure_draws_cameras_and_bev(tmp_path: Path):
     ]
     png = draw_sample(tmp_path / "sample.png", batch, panels)
     assert png.read_bytes()[:8] == PNG
+
+
+def test_rates_print_in_percent_and_every_title_names_its_unit():
+    data = results()
+    data["models"]["vanilla"]["attacks"]["clean"]["metrics"]["plan_col_at_avg"] = 0.0417
+    data["models"]["vanilla"]["attacks"]["clean"]["metrics"]["plan_rule_violation/red_light"] = 0.5
+    lines = tables_markdown(data).splitlines()
+    collision = lines.index("## Collision rate avg (%)")
+    assert lines[collision + 4].startswith("| vanilla | 4.17 |")  # 0.0417 -> 4.17 %
+    red = lines.index("## Red-light violation rate (%)")
+    assert lines[red + 4].startswith("| vanilla | 50.00 |")
+    titles = [line for line in lines if line.startswith("## ") and "Sanity" not in line]
+    assert all(t.split(" (", 1)[-1].split(")")[0] in UNITS for t in titles), titles
