@@ -45,7 +45,11 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--names", nargs="+", default=None, help="row names (default: run folders)")
     p.add_argument("--config", type=Path, default=None, help="YAML with model.model and data")
     p.add_argument("--model", default=None, help="uniad_mini | vad_mini (instead of --config)")
-    p.add_argument("--attacks", default=DEFAULT_ATTACKS, help="comma list; 'clean' included")
+    p.add_argument(
+        "--attacks",
+        default=DEFAULT_ATTACKS,
+        help="comma list; 'clean' included; also the input conditions camera_shuffle, grey",
+    )
     p.add_argument("--adaptive", default="", help="module_wise,sub_loss,plan_targeted")
     p.add_argument("--corruptions", default="", help="e.g. contrast:1-5,snow:3")
     p.add_argument("--objective", default="total", choices=OBJECTIVES)

@@ -15,9 +15,12 @@ DDP cases are refused alike on every rank: ``limit_batches`` (Lightning counts i
 it would judge other samples than a single process) and a rank without val batches (Lightning
 skips the loop there and the other ranks would wait forever in the reduction).
 
-Attacks (:class:`AttackSpec`) come in five kinds:
+Attacks (:class:`AttackSpec`) come in six kinds:
 
 - ``clean``: the batch as is;
+- ``input``: an input condition of :mod:`~ma2t_pl.evaluation.conditions` (``camera_shuffle``:
+  every sample sees the cameras of a sample of another scene, drawn once over the evaluated val
+  samples; ``grey``: every pixel 0.5), how much the model looks at its cameras;
 - ``image``: an :data:`~ma2t_pl.evaluation.ATTACKS` entry; the model sees ``adv_img``;
 - ``adaptive``: :func:`~ma2t_pl.evaluation.adaptive_attack`; its noise at every injection point
   goes in through a :class:`NoiseInjector`;
@@ -50,6 +53,12 @@ from torchmetrics import Metric
 from ma2t_pl.checkpoints import MODEL_CLASS_KEY, load_checkpoint, load_model_weights
 from ma2t_pl.evaluation.adaptive import ADAPTIVE_ATTACKS, adaptive_attack
 from ma2t_pl.evaluation.attacks import ATTACKS
+from ma2t_pl.evaluation.conditions import (
+    CONDITIONS,
+    CameraShuffle,
+    evaluated_indices,
+    grey_images,
+)
 from ma2t_pl.evaluation.corruptions import CORRUPTIONS, SEVERITIES, CorruptImages
 from ma2t_pl.evaluation.objectives import (
     OBJECTIVES,
@@ -63,7 +72,7 @@ from ma2t_pl.evaluation.white_box import DEFAULT_STEPS
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.metrics import build_metrics
 
-AttackKind = Literal["clean", "image", "adaptive", "corruption", "transfer"]
+AttackKind = Literal["clean", "input", "image", "adaptive", "corruption", "transfer"]
 FIXED_OBJECTIVE = ("apgd_total", "apgd_plan")  # these attacks choose their own objective
 QUERY_ATTACKS = ("square",)  # their ``steps`` is a query budget
 
@@ -105,17 +114,21 @@ def parse_attacks(
     adaptive: str | Sequence[str] = (),
     corruptions: str | Sequence[str] = (),
 ) -> list[AttackSpec]:
-    """The attack list of ``--attacks``, ``--adaptive`` and ``--corruptions`` (``name:1-5``)."""
+    """The attack list of ``--attacks``, ``--adaptive`` and ``--corruptions`` (``name:1-5``).
+
+    ``--attacks`` also takes the input conditions (:data:`~ma2t_pl.evaluation.conditions.CONDITIONS`).
+    """
     specs: list[AttackSpec] = []
     for name in _items(attacks):
         if name == "clean":
             specs.append(AttackSpec("clean", "clean"))
+        elif name in CONDITIONS:
+            specs.append(AttackSpec(name, "input", name))
         elif name in ATTACKS:
             specs.append(AttackSpec(name, "image", name))
         else:
-            raise ValueError(
-                f"--attacks: unknown attack {name!r}; known: clean, {', '.join(ATTACKS)}"
-            )
+            known = ", ".join(["clean", *CONDITIONS, *ATTACKS])
+            raise ValueError(f"--attacks: unknown attack {name!r}; known: {known}")
     for name in _items(adaptive):
         if name not in ADAPTIVE_ATTACKS:
             raise ValueError(
@@ -183,11 +196,23 @@ def perturb(
     spec: AttackSpec,
     settings: AttackSettings,
     seed: int,
+    shuffle: CameraShuffle | None = None,
 ) -> Perturbed:
-    """Apply ``spec`` to ``batch`` (image and adaptive attacks need autograd)."""
+    """Apply ``spec`` to ``batch`` (image and adaptive attacks need autograd).
+
+    ``camera_shuffle`` needs ``shuffle``, its mapping over the evaluated dataset.
+    """
     batch = dict(batch)
     if spec.kind == "clean":
         return Perturbed(batch)
+    if spec.kind == "input":
+        if spec.name == "grey":
+            return Perturbed(grey_images(batch))
+        if shuffle is None:
+            raise ValueError(
+                "camera_shuffle needs its mapping over the evaluated val samples (a CameraShuffle)"
+            )
+        return Perturbed(shuffle(batch))
     if spec.kind == "corruption":
         return Perturbed(CorruptImages(spec.name, spec.severity, seed)(batch))
     if spec.kind == "transfer":
@@ -288,6 +313,7 @@ class AttackedEvaluation(LightningModule):
         self.task_metrics = nn.ModuleDict({k: build_metrics(model) for k in keys})
         self.attack_stats = nn.ModuleDict({k: AttackStats() for k in keys})
         self.results: dict[str, dict[str, Any]] = {}
+        self.shuffle: CameraShuffle | None = None
 
     def setup(self, stage: str) -> None:
         """Under DDP, fail on every rank if one rank has no val batches (module docstring)."""
@@ -305,11 +331,23 @@ class AttackedEvaluation(LightningModule):
                 "val scene, so use fewer devices or more val scenes"
             )
 
+    def on_validation_start(self) -> None:
+        """``camera_shuffle``: draw its mapping over the samples this run evaluates."""
+        self.shuffle = None
+        if not any(s.kind == "input" and s.name == "camera_shuffle" for s in self.specs):
+            return
+        trainer = self.trainer
+        loader = trainer.val_dataloaders
+        if isinstance(loader, (list, tuple)):
+            loader = loader[0]
+        indices = evaluated_indices(loader, trainer.num_val_batches[0], trainer.world_size)
+        self.shuffle = CameraShuffle(loader.dataset, indices, self.settings.seed)
+
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         seed = batch_seed(self.settings.seed, batch, batch_idx)
         for i, spec in enumerate(self.specs):
             start = time.perf_counter()
-            perturbed = perturb(self.model, batch, spec, self.settings, seed)
+            perturbed = perturb(self.model, batch, spec, self.settings, seed, self.shuffle)
             if self.store_root is not None and spec.kind == "image":
                 store = PerturbationStore(self.store_root / spec.label)
                 store.save_batch(batch, perturbed.batch["img"])
@@ -600,10 +638,10 @@ def sample_figure(
     settings: AttackSettings = AttackSettings(),  # noqa: B008 (frozen dataclass)
 ) -> Path:
     """The first val sample: the first model clean and attacked, every other model attacked
-    ("defended"), under the first attack of ``specs`` that is not ``clean``."""
+    ("defended"), under the first attack of ``specs`` that is not ``clean`` or an input condition."""
     from ma2t_pl.evaluation.report import SamplePanel, draw_sample
 
-    attack = next((s for s in specs if s.kind not in ("clean", "transfer")), None)
+    attack = next((s for s in specs if s.kind not in ("clean", "input", "transfer")), None)
     if attack is None:
         raise ValueError("the sample figure needs an attack besides 'clean'")
     names = list(models)

@@ -8,7 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from datamodules.generate import generate_dataroot
 from ma2t_pl.cli import main
+from ma2t_pl.evaluation.report import TASK_METRICS
+from tests.conftest import SMALL_IMAGE_SIZE
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 METRIC_KEYS = {
@@ -100,6 +103,96 @@ def test_tables_are_written(evaluated):
     with (out / "table.csv").open() as f:
         rows = list(csv.reader(f))
     assert rows[0] == ["method", "clean", "fgsm"] and rows[1][0] == "vanilla_uniad_mini"
+
+
+def markdown_tables(text: str) -> dict[str, tuple[list[str], dict[str, list[str]]]]:
+    """``## title`` -> (column labels, {row name: cells}) of every table in a table.md."""
+    tables: dict[str, tuple[list[str], dict[str, list[str]]]] = {}
+    title = ""
+    for line in text.splitlines():
+        if line.startswith("## "):
+            title = line[3:]
+        elif line.startswith("| ") and title:
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if title not in tables:
+                tables[title] = (cells[1:], {})
+            else:
+                tables[title][1][cells[0]] = cells[1:]
+    return tables
+
+
+def check_tables(results: dict, text: str) -> int:
+    """Every number of table.md equals its results.json value in the unit its title names."""
+    tables = markdown_tables(text)
+    checked = {"Planning L2 avg (m), white box (Table I)": "plan_l2_at_avg"}
+    checked.update({title: key for title, key, _ in TASK_METRICS if title in tables})
+    numbers = 0
+    for title, key in checked.items():
+        unit = title.split(" (", 1)[1].split(")")[0]
+        scale = {"%": 100.0, "m": 1.0, "0-1": 1.0}[unit]
+        labels, rows = tables[title]
+        for name, model in results["models"].items():
+            for label, cell in zip(labels, rows[name], strict=True):
+                value = model["attacks"][label]["metrics"].get(key)
+                assert cell == ("-" if value is None else f"{value * scale:.2f}"), (title, label)
+                numbers += value is not None
+    return numbers
+
+
+def test_table_numbers_are_the_results_in_the_unit_each_title_names(evaluated, tmp_path: Path):
+    results, out = evaluated
+    assert check_tables(results, (out / "table.md").read_text()) > 10
+    # this tiny run has no 3 s targets (collision avg "-"): give it a rate, redraw with ma2t report
+    results = json.loads((out / "results.json").read_text())
+    results["models"]["vanilla_uniad_mini"]["attacks"]["fgsm"]["metrics"]["plan_col_at_avg"] = (
+        0.0417
+    )
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    main(["report", f"--results={tmp_path / 'results.json'}", f"--out={tmp_path}"])
+    text = (tmp_path / "table.md").read_text()
+    check_tables(results, text)
+    assert "| vanilla_uniad_mini | - | 4.17 |" in text.splitlines()  # a fraction, printed in %
+
+
+@pytest.fixture(scope="module")
+def three_scenes(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three scenes of four samples: with --val-scenes=2 the val set spans two scenes."""
+    out = tmp_path_factory.mktemp("synth3") / "nuscenes"
+    return generate_dataroot(
+        out, scenes=3, seed=7, image_size=SMALL_IMAGE_SIZE, version="v1.0-mini", workers=1,
+        samples_per_scene=4,
+    )  # fmt: skip
+
+
+def test_input_conditions_run_through_the_cli(checkpoint: Path, three_scenes: Path, tmp_path):
+    options = data_options(three_scenes, tmp_path)
+    options[2] = "--val-scenes=2"  # two scenes of two batches each
+    results = main(
+        [
+            "evaluate", f"--ckpt={checkpoint}", f"--config={CONFIGS / 'vanilla_uniad_mini.yaml'}",
+            *options, "--attacks=clean,camera_shuffle,grey", "--no-progress",
+            f"--out={tmp_path / 'eval'}",
+        ]
+    )  # fmt: skip
+    attacks = results["models"]["vanilla_uniad_mini"]["attacks"]
+    assert [(k, v["kind"]) for k, v in attacks.items()] == [
+        ("clean", "clean"), ("camera_shuffle", "input"), ("grey", "input"),
+    ]  # fmt: skip
+    for entry in attacks.values():
+        assert set(entry["metrics"]) >= METRIC_KEYS and entry["samples"] == 8
+    assert "| method | clean | camera_shuffle | grey |" in (tmp_path / "eval/table.md").read_text()
+
+
+def test_camera_shuffle_over_one_val_scene_is_a_clear_error(checkpoint: Path, small_dataroot):
+    with pytest.raises(ValueError, match="camera_shuffle: the evaluated val samples come from"):
+        main(
+            [
+                "evaluate", f"--ckpt={checkpoint}", "--model=uniad_mini",
+                *data_options(small_dataroot, checkpoint.parents[3]),
+                "--attacks=clean,camera_shuffle", "--no-progress",
+                f"--out={checkpoint.parents[3] / 'eval-one-scene'}",
+            ]
+        )  # fmt: skip
 
 
 def test_report_command_writes_markdown_csv_and_png(evaluated, tmp_path: Path):
