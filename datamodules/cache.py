@@ -1,7 +1,9 @@
 """A content-keyed, pickle-free cache for preprocessed targets and resized images.
 
-The key hashes the dataroot's table and map files together with every target setting and
-:data:`CACHE_FORMAT` (plus the source of the target code), so any change rebuilds into a new
+The key covers everything a cache folder is made from: the bytes of the dataroot's tables, map
+expansion and CAN bus files, the size and modification time of every camera image the tables
+point to (:func:`stat_digest`), every target setting, :data:`CACHE_FORMAT`,
+:data:`PREPROCESS_VERSION` and the source of the target code; so any change rebuilds into a new
 folder and a stale cache is never read. Every file is written to a temporary name in its final
 folder and moved into place with ``os.replace``; the manifest is written last, so a folder without
 one is an unfinished build and is not used. Arrays are ``.npz`` / ``.npy`` read with
@@ -15,7 +17,7 @@ import io
 import json
 import os
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +25,11 @@ import numpy as np
 
 # Bump when the layout of the cached files changes.
 CACHE_FORMAT = 1
+# Bump whenever the preprocessing makes something else of the same dataroot: the targets, the
+# image resizing, the arrays of a scene. The key hashes the source of nuscenes_reader.py,
+# targets.py and map_raster.py itself, but not datamodule.preprocess_scene, spec.py, rig.py or
+# the libraries they call, so a change there must bump this number.
+PREPROCESS_VERSION = 1
 MANIFEST = "manifest.json"
 
 
@@ -44,10 +51,49 @@ def files_digest(paths: Iterable[Path], root: Path) -> str:
     return h.hexdigest()
 
 
+def stat_digest(names: Iterable[str], root: Path) -> str:
+    """sha256 over the names of files under ``root`` with their size and modification time.
+
+    The camera images are keyed this way, not by their bytes: one ``stat`` per image keeps the
+    key cheap for a real dataroot (hundreds of thousands of JPEGs, tens of GB, read again at
+    every start), and truncating, rewriting, replacing or deleting a file changes its size or
+    mtime. What it misses is new bytes of the same size written under a restored mtime; a copy
+    that keeps mtimes (``cp -p``, ``rsync -a``, ``shutil.copytree``) reuses the cache, one that
+    does not rebuilds it.
+    """
+    h = hashlib.sha256()
+    for name in sorted(names):
+        try:
+            st = os.stat(Path(root) / name)
+            mark = f"{st.st_size}:{st.st_mtime_ns}"
+        except OSError:  # missing or unreadable: the rebuild reports it with the file's name
+            mark = "missing"
+        h.update(f"{name}\0{mark}\0".encode())
+    return h.hexdigest()
+
+
 def cache_key(settings: Mapping[str, Any]) -> str:
-    """A short stable hash of JSON-serialisable settings (always including CACHE_FORMAT)."""
-    text = json.dumps({"cache_format": CACHE_FORMAT, **settings}, sort_keys=True)
+    """A short stable hash of JSON-serialisable settings (always with CACHE_FORMAT and
+    PREPROCESS_VERSION)."""
+    versions = {"cache_format": CACHE_FORMAT, "preprocess_version": PREPROCESS_VERSION}
+    text = json.dumps({**versions, **settings}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def memo_json(folder: Path, key: str, compute: Callable[[], Any]) -> Any:
+    """``compute()``, kept as ``folder/key.json`` for the next call with the same ``key``.
+
+    For values that are a pure function of what ``key`` hashes (the camera file list of a set
+    of table bytes), so a kept value can never be stale.
+    """
+    path = Path(folder) / f"{key}.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        pass
+    value = compute()
+    atomic_write_bytes(path, json.dumps(value).encode())
+    return value
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -35,7 +35,7 @@ from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from datamodules import cache, map_raster, nuscenes_reader, targets
+from datamodules import cache, map_raster, nuscenes_reader, targets, verify
 from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, load_image
 from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, MAX_HISTORY, BEVGrid
 
@@ -371,7 +371,14 @@ class NuScenesDataModule(LightningDataModule):
             shutil.rmtree(tmp, ignore_errors=True)
 
     def cache_folder(self) -> Path:
-        """The cache folder of this dataroot and these settings (hashes the table and map files)."""
+        """The cache folder of this dataroot and these settings.
+
+        Its key covers every input of the preprocessing (:mod:`datamodules.cache`): the bytes of
+        the tables, map expansion and CAN bus files, the size and mtime of every key-frame camera
+        image the tables name, the target code, ``cache.PREPROCESS_VERSION`` and the settings.
+        The image list is a function of the table bytes, so it is kept per table digest and the
+        tables are parsed for it once, not at every start.
+        """
         if not self.dataroot.is_dir():
             raise DatasetFormatError(f"dataroot {str(self.dataroot)!r} does not exist")
         table_dir = self.dataroot / self.version
@@ -382,9 +389,17 @@ class NuScenesDataModule(LightningDataModule):
         maps = sorted((self.dataroot / "maps" / "expansion").glob("*.json"))
         can_bus = sorted((self.dataroot / "can_bus").glob("*_pose.json"))
         code = [Path(m.__file__) for m in (nuscenes_reader, targets, map_raster)]
+        tables = cache.files_digest(files, self.dataroot)
+        images = cache.memo_json(
+            self.cache_root / "camera_files",
+            f"{tables}-{self.version}",
+            lambda: verify.camera_files(self.dataroot, self.version),
+        )
         key = cache.cache_key(
             {
-                "data": cache.files_digest(files + maps + can_bus, self.dataroot),
+                "tables": tables,
+                "maps_can_bus": cache.files_digest(maps + can_bus, self.dataroot),
+                "images": cache.stat_digest(images, self.dataroot),
                 "code": cache.files_digest(code, code[0].parent),
                 "version": self.version,
                 "image_size": list(self.image_size),

@@ -56,6 +56,13 @@ def data_main(args: list[str]) -> None:
     prev.add_argument("--version", default="v1.0-trainval")
     prev.add_argument("--index", type=int, default=0, help="sample index in the dataset")
     prev.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    ver = sub.add_parser(
+        "verify",
+        help="check every file a dataroot's tables reference and list all problems (exit 1 if any)",
+    )
+    ver.add_argument("--dataroot", type=Path, required=True)
+    ver.add_argument("--version", default="v1.0-trainval")
+    ver.add_argument("--workers", type=int, default=1, help="processes decoding the images")
     ns = parser.parse_args(args)
 
     if ns.action == "generate":
@@ -72,11 +79,22 @@ def data_main(args: list[str]) -> None:
             workers=ns.workers,
         )
         print(f"wrote {ns.scenes} scenes to {root}")
-    else:
+    elif ns.action == "preview":
         from datamodules.preview import render_preview
 
         out = render_preview(ns.dataroot, ns.index, ns.out, version=ns.version)
         print(f"wrote {out}")
+    else:
+        from datamodules.verify import verify_dataroot
+
+        if ns.workers < 1:
+            parser.error(f"--workers must be >= 1, got {ns.workers}")
+        report = verify_dataroot(ns.dataroot, ns.version, workers=ns.workers)
+        for problem in report.problems:
+            print(problem)
+        print(report.summary())
+        if not report.ok:
+            raise SystemExit(1)
 
 
 def baselines_main(args: list[str]) -> dict[str, float]:
