@@ -1,38 +1,95 @@
 """The ``ma2t`` command: Lightning's fit/validate/test/predict plus the project's own tools.
 
 ``ma2t fit|validate|test|predict`` is a :class:`LightningCLI` over :class:`DrivingModule` and
-:class:`NuScenesDataModule`, driven by the YAML files in ``configs/``. ``ma2t data ...`` generates
-and previews synthetic nuScenes dataroots. ``main(args)`` is what the console script and
-``python -m ma2t_pl`` call, and what tests call with an argument list.
+:class:`NuScenesDataModule`, driven by the YAML files in ``configs/``. ``ma2t data ...`` generates,
+previews and verifies nuScenes dataroots. ``main(args)`` runs a command and returns what it made
+(for Python callers and tests; errors are raised); ``console_main`` is the console script and
+``python -m ma2t_pl``: it turns the errors of user input into one line (:func:`user_error`).
 """
 
 from __future__ import annotations
 
 import argparse
+import dis
+import functools
+import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from lightning.pytorch.cli import LightningCLI
+if TYPE_CHECKING:
+    from lightning.pytorch.cli import LightningCLI
 
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 
+# ``ma2t --help``: one line per command main() dispatches (a test keeps the two lists equal).
+SUBCOMMANDS = {
+    "fit": "train a model, vanilla or adversarial, from a YAML of configs/ (LightningCLI)",
+    "validate": "one pass over the validation split: the clean metrics of a checkpoint",
+    "test": "the same over the test loader (the val scenes; nuScenes test has no labels)",
+    "predict": "the model's predictions on the val scenes",
+    "data": "generate, preview or verify a nuScenes-format dataroot",
+    "baselines": "trivial baselines on the validation split: the numbers a model must beat",
+    "evaluate": "clean and attacked evaluation of checkpoints: results.json, table.md/csv",
+    "report": "tables and PNG figures from results.json files and training logs",
+    "experiment": "train, evaluate and tabulate one of the paper's experiments (resumable)",
+}
+DEBUG_ENV = "MA2T_DEBUG"
+# Exception types the project raises, with a message for the user, when it checks its input.
+USER_ERROR_TYPES = (
+    ValueError,  # DatasetFormatError is one
+    TypeError,
+    KeyError,
+    FileNotFoundError,
+    FileExistsError,
+    IsADirectoryError,
+    NotADirectoryError,
+    PermissionError,
+)
+_PROJECT_DIRS = tuple(
+    str(Path(__file__).resolve().parents[1] / name) + os.sep
+    for name in ("ma2t_pl", "datamodules", "callbacks")
+)
+_CKPT_NAMES = ("last", "best", "hpc")  # --ckpt_path values Lightning resolves itself
 
-class MA2TCLI(LightningCLI):
-    """LightningCLI whose checkpoints are always read with ``weights_only=True``."""
 
-    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
-        kwargs = super()._prepare_subcommand_kwargs(subcommand)
-        if "weights_only" in kwargs and kwargs["weights_only"] is None:
-            kwargs["weights_only"] = True
-        return kwargs
+@functools.cache
+def cli_class() -> type[LightningCLI]:
+    """``MA2TCLI``, the LightningCLI of ``ma2t fit|validate|test|predict``, made on first use:
+    importing Lightning takes seconds, which ``ma2t --help`` and the tools need not wait for."""
+    from lightning.pytorch.cli import LightningCLI
+
+    class MA2TCLI(LightningCLI):
+        """LightningCLI whose checkpoints are always read with ``weights_only=True``."""
+
+        def parse_arguments(self, parser: Any, args: Any) -> None:
+            # main() always passes the argument list, the console script's included, so
+            # Lightning's warning about args beside sys.argv would print on every command.
+            self.config = parser.parse_args(args)
+
+        def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
+            kwargs = super()._prepare_subcommand_kwargs(subcommand)
+            if "weights_only" in kwargs and kwargs["weights_only"] is None:
+                kwargs["weights_only"] = True
+            ckpt = kwargs.get("ckpt_path")
+            if (
+                isinstance(ckpt, str)
+                and ckpt not in _CKPT_NAMES
+                and not ckpt.startswith("registry")
+                and "://" not in ckpt
+                and not Path(ckpt).is_file()
+            ):
+                raise FileNotFoundError(f"--ckpt_path {ckpt}: no such checkpoint file")
+            return kwargs
+
+    return MA2TCLI
 
 
-def lightning_main(args: list[str]) -> MA2TCLI:
+def lightning_main(args: list[str]) -> LightningCLI:
     from datamodules.datamodule import NuScenesDataModule
     from ma2t_pl.lightning_module import DrivingModule
 
-    return MA2TCLI(
+    return cli_class()(
         DrivingModule,
         NuScenesDataModule,
         args=args,
@@ -183,19 +240,109 @@ COMMANDS = {
 }
 
 
+USAGE = "usage: ma2t COMMAND [ARGS] (ma2t COMMAND --help: the options of a command)"
+
+
+def top_level_help() -> str:
+    """``ma2t --help``: every command, one line each."""
+    width = max(len(name) for name in SUBCOMMANDS) + 2
+    lines = [
+        USAGE,
+        "",
+        "Adversarial training and robustness evaluation of end-to-end driving models.",
+        "",
+        "commands:",
+        *(f"  {name:<{width}}{line}" for name, line in SUBCOMMANDS.items()),
+        "",
+        "options:",
+        f"  {'--help':<{width}}this list",
+        f"  {'--debug':<{width}}anywhere in a command (or {DEBUG_ENV}=1): show the traceback of",
+        f"  {'':<{width}}an input error (bad config, option, file, dataroot), else one line",
+    ]
+    return "\n".join(lines)
+
+
 def main(args: list[str] | None = None) -> Any:
     args = list(sys.argv[1:] if args is None else args)
-    if args and args[0] in COMMANDS:
+    if args[:1] in (["-h"], ["--help"]):
+        print(top_level_help())
+        raise SystemExit(0)
+    if not args:
+        print(f"{USAGE}\nma2t: error: give a command; ma2t --help lists them", file=sys.stderr)
+        raise SystemExit(2)
+    if args[0] in COMMANDS:
         return COMMANDS[args[0]](args[1:])
-    if not args or args[0] in LIGHTNING_COMMANDS or args[0].startswith("-"):
+    if args[0] in LIGHTNING_COMMANDS or args[0].startswith("-"):
         return lightning_main(args)
     known = ", ".join([*LIGHTNING_COMMANDS, *COMMANDS])
     raise SystemExit(f"ma2t: unknown command {args[0]!r}; choose one of: {known}")
 
 
-def console_main() -> int:
-    """The ``ma2t`` console script: ``main`` returns objects for Python callers, the shell gets 0."""
-    main()
+def _raised_by_project(err: BaseException) -> bool:
+    """Whether ``err`` comes from a ``raise`` statement in this project's own code.
+
+    Where the traceback ends tells a check of the input (``raise ValueError("...")`` in
+    ma2t_pl/, datamodules/ or callbacks/) from a bug: an error raised inside a library, or
+    raised by Python itself in our code (a bad index, a wrong call), ends elsewhere or on
+    another instruction.
+    """
+    tb = err.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    code = tb.tb_frame.f_code
+    if not str(Path(code.co_filename).resolve()).startswith(_PROJECT_DIRS):
+        return False
+    return any(
+        ins.offset == tb.tb_lasti and ins.opname == "RAISE_VARARGS"
+        for ins in dis.get_instructions(code)
+    )
+
+
+def user_error(err: BaseException) -> BaseException | None:
+    """The error of user input in ``err``, or None for a bug (which keeps its traceback).
+
+    The rule: an exception of :data:`USER_ERROR_TYPES` raised on purpose by the project's code
+    (:func:`_raised_by_project`). Lightning re-raises errors of the model's and datamodule's
+    hooks as they are, but jsonargparse wraps those of the classes it instantiates (``raise ...
+    from err``), so the ``__cause__`` chain is searched and its first such error returned.
+    """
+    seen: set[int] = set()
+    current: BaseException | None = err
+    while current is not None and id(current) not in seen:
+        seen.add(id(current))
+        if isinstance(current, USER_ERROR_TYPES) and _raised_by_project(current):
+            return current
+        current = current.__cause__
+    return None
+
+
+def _message(err: BaseException) -> str:
+    if isinstance(err, KeyError) and len(err.args) == 1 and isinstance(err.args[0], str):
+        return err.args[0]  # str(KeyError) would quote it
+    return str(err)
+
+
+def console_main(args: list[str] | None = None) -> int:
+    """The ``ma2t`` console script: runs :func:`main`, returns the exit status for the shell.
+
+    A user error (:func:`user_error`) prints its message on one line and returns 2, as an
+    argument error of argparse does; ``--debug`` (taken out of the arguments) or
+    ``MA2T_DEBUG=1`` lets it raise with its traceback instead. Other errors always raise.
+    """
+    args = list(sys.argv[1:] if args is None else args)
+    debug = "--debug" in args or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    args = [a for a in args if a != "--debug"]
+    try:
+        main(args)
+    except Exception as err:
+        found = None if debug else user_error(err)
+        if found is None:
+            raise
+        print(f"ma2t: error: {_message(found)}", file=sys.stderr)
+        print(f"(ma2t --debug ... or {DEBUG_ENV}=1 shows the traceback)", file=sys.stderr)
+        return 2
     return 0
 
 
