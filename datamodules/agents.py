@@ -36,6 +36,7 @@ CORRIDOR_OVERLAP = 3.0  # m
 BRAKE_LIGHT_DECEL = 1.0  # m/s^2: rear lamps light above this deceleration and at a standstill
 # the ego's future is bound by an obstacle when it cuts the ego's free-road acceleration by this
 BINDING_ACCEL = 0.3  # m/s^2
+WHEELBASE_SHARE = 0.6  # of a vehicle's length between its axles
 PEDESTRIAN_STEP = 1.0  # m ahead of a walker that must be free of vehicles
 PEDESTRIAN_GAP_TIME = 1.5  # s: a walker waits for a vehicle this close in time
 
@@ -99,7 +100,7 @@ class Simulation:
     """Steps a fixed set of actors; actor 0 is the ego (a vehicle).
 
     ``controls`` are the junctions' stop lines, which every vehicle obeys by
-    :class:`~datamodules.traffic_control.StopRules` (``cross_paths``: the crossroad traffic a
+    :class:`~datamodules.traffic_control.StopRules` (``priority``: the traffic a
     stop sign yields to, by junction). After each step ``ego_cause`` names what bound the
     ego's acceleration (a tag such as ``"red_light"``, ``"pedestrian"``, ``"lead_braking"``;
     ``""`` on a free road) and ``accel`` holds every actor's acceleration.
@@ -109,7 +110,7 @@ class Simulation:
         self,
         actors: list[Actor],
         controls: list[StopControl] | None = None,
-        cross_paths: dict[int, list[int]] | None = None,
+        priority: dict[int, list[int]] | None = None,
     ) -> None:
         if not actors or actors[0].kind != VEHICLE:
             raise ValueError("Simulation needs the ego vehicle as actor 0")
@@ -146,7 +147,7 @@ class Simulation:
         self.controls = list(controls or [])
         vehicle_paths = [a.path if a.kind == VEHICLE else None for a in actors]
         ignores = np.array([a.ignores_signals for a in actors])
-        self.rules = StopRules(self.controls, vehicle_paths, ignores, dict(cross_paths or {}))
+        self.rules = StopRules(self.controls, vehicle_paths, ignores, dict(priority or {}))
         self.accel = np.zeros(len(actors))
         self.ego_cause = ""
 
@@ -161,10 +162,25 @@ class Simulation:
     def state(self) -> ActorState:
         xy = self.static[:, :2].copy()
         yaw = self.static[:, 2].copy()
-        moving = self.path_index >= 0
-        p_xy, p_yaw, _ = self._lookup(self.path_index[moving], self.s[moving])
-        xy[moving], yaw[moving] = p_xy, p_yaw
-        return ActorState(xy, yaw, np.where(moving, self.v, 0.0))
+        moving = np.flatnonzero(self.path_index >= 0)
+        xy[moving], yaw[moving] = self.path_pose(moving, self.s[moving])
+        return ActorState(xy, yaw, np.where(self.path_index >= 0, self.v, 0.0))
+
+    def path_pose(self, actors: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Box centre ``[n, 2]`` and heading of moving ``actors`` at arc lengths ``s``.
+
+        A vehicle's axles ride on its path and its box lies along the chord between them, so
+        a long vehicle in a tight turn cuts the corner as a real one does instead of swinging
+        its ends out of its lane (a walker's "axles" coincide).
+        """
+        rows = self.path_index[actors]
+        axle = np.where(self.kind[actors] == VEHICLE, WHEELBASE_SHARE / 2 * self.size[actors, 1], 0)
+        front, _, _ = self._lookup(rows, s + axle)
+        rear, heading, _ = self._lookup(rows, s - axle)
+        chord = front - rear
+        long_enough = np.linalg.norm(chord, axis=1) > 1e-6
+        heading = np.where(long_enough, np.arctan2(chord[:, 1], chord[:, 0]), heading)
+        return (front + rear) / 2, heading
 
     def obstacles(self, st: ActorState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per vehicle: free gap to the nearest obstacle in its corridor, that obstacle's speed
@@ -191,12 +207,23 @@ class Simulation:
         lon_ext = np.abs(length / 2 * np.cos(dpsi)) + np.abs(w / 2 * np.sin(dpsi))
         hit = dist < self.size[veh[vi], 0][:, None] / 2 + CORRIDOR_MARGIN + lat_ext
         gap = d[vi] - self.front[veh[vi]][:, None] - lon_ext
+        # the ego, whatever its rank, is an obstacle to anyone it is close ahead of: a slow
+        # ego crossing a junction must not be driven into
         crossing_ok = (self.rank[j] > self.rank[veh[vi]])[:, None] | (
-            (st.speed[j][:, None] > 1.0) & (gap < 8.0)
+            ((st.speed[j][:, None] > 1.0) | (j == 0)[:, None]) & (gap < 8.0)
         )
         eligible = (self.kind[j] != VEHICLE)[:, None] | (np.cos(dpsi) > 0.7) | crossing_ok
         pair_gap = np.where(hit & eligible & (gap > -CORRIDOR_OVERLAP), gap, np.inf).min(axis=1)
         np.minimum.at(best, vi, pair_gap)
+        # a crossing vehicle waiting for the ego no longer holds the ego up (no deadlock)
+        first = np.isfinite(pair_gap) & (pair_gap == best[vi])
+        waits_for_ego = np.zeros(len(self.actors), dtype=bool)
+        waits_for_ego[veh[vi[first & (j == 0)]]] = True
+        crossing = np.cos(st.yaw[j] - st.yaw[veh[vi]]) < 0.7
+        release = (vi == 0) & waits_for_ego[j] & crossing & (self.v[j] < 0.5)
+        if release.any():
+            pair_gap[release] = np.inf
+            best[0] = pair_gap[vi == 0].min(initial=np.inf)
         lead = np.isfinite(pair_gap) & (pair_gap == best[vi])
         along = np.cos(st.yaw[j[lead]] - st.yaw[veh[vi[lead]]])
         lead_v[vi[lead]] = np.maximum(st.speed[j[lead]] * along, 0.0)

@@ -37,13 +37,20 @@ from tqdm import tqdm
 
 from datamodules import cache, map_raster, nuscenes_reader, targets, verify
 from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, load_image
-from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, MAX_HISTORY, BEVGrid
+from datamodules.spec import (
+    CAMERA_NAMES,
+    DEFAULT_IMAGE_SIZE,
+    MAX_HISTORY,
+    SYNTHETIC_SCENES,
+    BEVGrid,
+)
 
 # Part of the synthetic dataroot's folder name: bump it whenever the generator writes other
 # files for the same seed, so an older dataroot in the cache is never taken for the current one
 # (v2: the CAN bus expansion, which gives the ego's speed at a scene's first sample; v3: lanes,
-# their centrelines and the lane graph in the map expansion, every other file as in v2).
-SYNTHETIC_FORMAT = "v3"
+# their centrelines and the lane graph in the map expansion, every other file as in v2; v4: the
+# scenario world: traffic lights, stop signs, brake lamps, the synthetic expansion's labels).
+SYNTHETIC_FORMAT = "v4"
 _PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
 _STRINGS = ("sample_token", "scene_token")
 
@@ -63,6 +70,7 @@ def preprocess_scene(
     for frame, token in enumerate(tokens):
         cams = tables.cameras(token)
         row = targets.sample_targets(scene, frame, grid)
+        row.update(targets.scenario_targets(scene, frame))
         row.update(map_raster.map_targets(layers, scene.lidar2global[frame], grid))
         row.update(
             targets.camera_targets(
@@ -304,7 +312,7 @@ class NuScenesDataModule(LightningDataModule):
         split: str = "tail",
         val_scenes: int = 8,
         generate_if_missing: bool = False,
-        synthetic_scenes: int = 38,
+        synthetic_scenes: int = SYNTHETIC_SCENES,
         seed: int = 0,
         history: int = 0,
     ) -> None:
@@ -374,7 +382,7 @@ class NuScenesDataModule(LightningDataModule):
         """The cache folder of this dataroot and these settings.
 
         Its key covers every input of the preprocessing (:mod:`datamodules.cache`): the bytes of
-        the tables, map expansion and CAN bus files, the size and mtime of every key-frame camera
+        the tables, map expansion, CAN bus and synthetic expansion files, the size and mtime of every key-frame camera
         image the tables name, the target code, ``cache.PREPROCESS_VERSION`` and the settings.
         The image list is a function of the table bytes, so it is kept per table digest and the
         tables are parsed for it once, not at every start.
@@ -388,6 +396,7 @@ class NuScenesDataModule(LightningDataModule):
                 raise DatasetFormatError(f"missing nuScenes table {str(f)!r}")
         maps = sorted((self.dataroot / "maps" / "expansion").glob("*.json"))
         can_bus = sorted((self.dataroot / "can_bus").glob("*_pose.json"))
+        can_bus += sorted((self.dataroot / "synthetic").glob("*.json"))  # scenario labels
         code = [Path(m.__file__) for m in (nuscenes_reader, targets, map_raster)]
         tables = cache.files_digest(files, self.dataroot)
         images = cache.memo_json(

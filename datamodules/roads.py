@@ -281,8 +281,9 @@ def _rect(pose: np.ndarray, x0: float, x1: float, y0: float, y1: float) -> np.nd
     return _to_global(local, pose)
 
 
-# junction control -> probability; most junctions are signalised, so that a route meets lights
-JUNCTION_CONTROLS: dict[str, float] = {"light": 0.6, "stop": 0.25, "": 0.15}
+# junction control -> probability: every junction is controlled, most by lights, so that a
+# route meets lights and the crossroad never crosses the ego's path unannounced
+JUNCTION_CONTROLS: dict[str, float] = {"light": 0.7, "stop": 0.3}
 
 
 def random_pieces(

@@ -171,13 +171,21 @@ def _hidden_pedestrian(sp: Any, layout: Layout, ego: Actor, cruise: float, reach
     return True
 
 
-def crossroad_actors(layout: Layout, actors: list[Actor]) -> dict[int, list[int]]:
-    """Junction piece -> indices of the actors driving its crossroad."""
+def priority_traffic(controls: list[StopControl], actors: list[Actor]) -> dict[int, list[int]]:
+    """Junction piece -> indices of the vehicles with priority there: those whose path passes
+    through the junction's square without crossing one of its stop lines (the crossroad, and
+    the oncoming traffic that enters from a crossroad arm), whom a stop sign yields to."""
     out: dict[int, list[int]] = {}
-    for lane, k in zip(layout.cross_lanes, layout.cross_lane_piece, strict=True):
-        for i, a in enumerate(actors):
-            if a.path is lane:
-                out.setdefault(k, []).append(i)
+    for junction in sorted({c.junction for c in controls}):
+        lines = [c for c in controls if c.junction == junction]
+        centre, radius = lines[0].centre, lines[0].square_radius
+        for i, a in enumerate(actors[1:], start=1):
+            if a.kind != VEHICLE or a.path is None:
+                continue
+            if np.linalg.norm(a.path.points - centre, axis=1).min() > radius:
+                continue
+            if all(line_crossing(a.path, c) is None for c in lines):
+                out.setdefault(junction, []).append(i)
     return out
 
 

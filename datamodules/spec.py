@@ -147,6 +147,7 @@ STOP_RULE_NAMES: tuple[str, ...] = ("none", "red_light", "stop_sign")
 
 KEYFRAME_HZ = 2.0
 SAMPLES_PER_SCENE = 40  # 20 s at 2 Hz
+SYNTHETIC_SCENES = 56  # the default synthetic dataset: 48 training and 8 validation scenes
 AGENT_FUTURE_STEPS = 12  # 6 s
 PLAN_STEPS = 6  # 3 s
 OCC_FRAMES = 5  # current + 4 future

@@ -30,9 +30,11 @@ YELLOW_TIME = 3.0  # s
 ALL_RED_TIME = 1.0  # s
 YELLOW_STOP_DECEL = 3.5  # m/s^2: at the yellow onset, stop if this deceleration suffices
 STOP_SIGN_WAIT = 1.0  # s standing at the line before a stop sign is served
+STOP_LINE_SETBACK = 3.0  # m from the square: room for a long vehicle turning out of it
 STOPPED_SPEED = 0.2  # m/s
 STOP_ZONE = 4.5  # m: a vehicle whose front is this close to the line stands "at the line"
-GAP_ACCEPTANCE = 5.0  # s: crossroad traffic this close in time keeps a stop sign unserved
+GAP_ACCEPTANCE = 8.0  # s: priority traffic this close in time keeps a stop sign unserved (a
+# standing start needs about 6 s to clear a junction square)
 # signal heads, oversized so a 128 px camera reads them: one over the far side of the square
 # above the lanes it faces (seen from the stop line), one on a post at the line's right end
 HEAD_SIZE = (1.3, 0.5, 2.2)  # width across the face, depth, height (m)
@@ -63,11 +65,11 @@ class SignalPlan:
         return YELLOW if u < self.green[group] + YELLOW_TIME else RED
 
     def next_change(self, group: int, t: float, to: str) -> float:
-        """The first time >= ``t`` at which ``group`` turns ``to``."""
+        """The first time >= ``t`` at which ``group`` turns ``to`` (to within 0.05 s)."""
         step = 0.05
         for k in range(int(2 * self.cycle / step) + 2):
             u = t + k * step
-            if self.state(group, u) == to and (k == 0 or self.state(group, u - step) != to):
+            if self.state(group, u) == to and self.state(group, u - step) != to:
                 return u
         return t
 
@@ -135,7 +137,7 @@ def junction_controls(layout: Layout, rng: np.random.Generator) -> list[StopCont
             arms[1] = (0.0, "ahead", False)  # stop signs on the route's axis only
         for angle, name, crossing in arms:
             centre, yaw = _arm_frame(pose, hw, angle)
-            x = hw + (4.5 if crossing else 0.5)
+            x = hw + (4.5 if crossing else STOP_LINE_SETBACK)
             # incoming traffic drives towards the centre (-x of the arm frame) on its +y half
             points = np.stack([_at(centre, yaw, x, 0.0), _at(centre, yaw, x, road)])
             inward = -np.array([np.cos(yaw), np.sin(yaw)])
@@ -229,10 +231,10 @@ class StopRules:
         controls: list[StopControl],
         paths: list[Path | None],
         ignores: np.ndarray,
-        cross_paths: dict[int, list[int]],
+        priority: dict[int, list[int]],
     ) -> None:
         """``paths[i]`` is vehicle slot ``i``'s path (None: not a vehicle); ``ignores[i]``
-        marks a vehicle that runs every light and sign; ``cross_paths[junction]`` are the
+        marks a vehicle that runs every light and sign; ``priority[junction]`` are the
         actor indices of the crossroad traffic a stop sign there yields to."""
         self.controls = controls
         rows, cols, s_line = [], [], []
@@ -251,10 +253,10 @@ class StopRules:
         self.going = np.zeros(len(rows), dtype=bool)  # decided at yellow to go on
         self.served = np.zeros(len(rows), dtype=bool)  # stop signs: stood and found a gap
         self.waited = np.zeros(len(rows))  # seconds stood at the line
-        self.cross_paths = cross_paths
+        self.priority = priority
         self.centre_s: dict[tuple[int, int], float] = {}  # (actor, junction) -> s of the centre
         centres = {c.junction: c.centre for c in controls}
-        for junction, actors in cross_paths.items():
+        for junction, actors in priority.items():
             if junction not in centres:
                 continue
             centre = centres[junction]
@@ -309,10 +311,10 @@ class StopRules:
                 self.served[r] = True
 
     def _crossroad_clear(self, control: StopControl, s: np.ndarray, v: np.ndarray) -> bool:
-        for a in self.cross_paths.get(control.junction, []):
+        for a in self.priority.get(control.junction, []):
             d = self.centre_s[(a, control.junction)] - s[a]
             if -control.square_radius < d < control.square_radius:  # in the square
                 return False
-            if 0.0 < d < 70.0 and d / max(v[a], 0.5) < GAP_ACCEPTANCE:
+            if 0.0 < d < 100.0 and d / max(v[a], 0.5) < GAP_ACCEPTANCE:
                 return False
         return True

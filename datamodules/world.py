@@ -322,8 +322,8 @@ def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCEN
     sp.actors.append(ego)
     _populate(sp, layout, ego, cruise, duration)
     placed = scenarios.place(sp, layout, controls, ego, cruise, duration)
-    cross = scenarios.crossroad_actors(layout, sp.actors)
-    sim = Simulation(sp.actors, controls, cross)
+    priority = scenarios.priority_traffic(controls, sp.actors)
+    sim = Simulation(sp.actors, controls, priority)
     return SceneSetup(name, road_type, lanes, layout, sp.actors, sim, controls, placed)
 
 

@@ -28,7 +28,7 @@ ego's acceleration (the CAN bus's) by inverting the IDM (:func:`desired_speed`):
   else exact: how precise a camera model's perception must be for such a planner to pay.
 
 Compare with the blind planner on the same split (``ma2t baselines``): ``python
-scripts/ego_predictability.py [--scenes 38] [--val-scenes 8] [--seed 0]
+scripts/ego_predictability.py [--scenes 56] [--val-scenes 8] [--seed 0]
 [--perception-noise 0.4:1.0,0.85:1.9]``.
 """
 
@@ -49,7 +49,7 @@ from datamodules.agents import (
     idm_acceleration,
     idm_desired_gap,
 )
-from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE
+from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE, SYNTHETIC_SCENES
 from datamodules.world import EGO_REAR_AXLE, SIM_HZ, build_scene, ego_frame_origin
 
 PLAN_STEPS = 6  # 3 s at 2 Hz, as ``ego_fut_traj``
@@ -147,7 +147,7 @@ def follow_lead(sim: Simulation, view: LeadView, keyframes: int, lead_accel: boo
         return float(sim._lookup(route, np.array([view.s + covered]))[2][0])
 
     s = view.s + idm_distances(view, keyframes, lead_accel, limit)
-    xy, yaw, _ = sim._lookup(np.repeat(route, len(s)), s)
+    xy, yaw = sim.path_pose(np.zeros(len(s), dtype=np.int64), s)
     return xy - EGO_REAR_AXLE * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
 
 
@@ -259,7 +259,9 @@ def report(
 def main(argv: list[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=0, help="the synthetic data's seed")
-    parser.add_argument("--scenes", type=int, default=38, help="scenes in the dataroot")
+    parser.add_argument(
+        "--scenes", type=int, default=SYNTHETIC_SCENES, help="scenes in the dataroot"
+    )
     parser.add_argument("--val-scenes", type=int, default=8)
     parser.add_argument(
         "--perception-noise",

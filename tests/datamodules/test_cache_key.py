@@ -68,6 +68,12 @@ def _change_map(root: Path) -> None:
     path.write_text(path.read_text() + " ")
 
 
+def _add_scenario_labels(root: Path) -> None:
+    path = root / "synthetic" / "labels.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text("{}")
+
+
 def _truncate_image(root: Path) -> None:
     image = _image(root)
     image.write_bytes(image.read_bytes()[:40])
@@ -93,8 +99,8 @@ def _delete_image(root: Path) -> None:
 
 @pytest.mark.parametrize(
     "change",
-    [_change_table, _change_map, _truncate_image, _rewrite_image_same_size, _touch_image,
-     _delete_image],
+    [_change_table, _change_map, _add_scenario_labels, _truncate_image, _rewrite_image_same_size,
+     _touch_image, _delete_image],
 )  # fmt: skip
 def test_each_changed_input_gets_a_new_folder(root, built, change):
     cache_dir, folder = built

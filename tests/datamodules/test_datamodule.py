@@ -37,6 +37,9 @@ EXPECTED = {
     "scene_index": (torch.int64, (B,)),
     "frame_index": (torch.int64, (B,)),
     "timestamp": (torch.int64, (B,)),
+    "ability": (torch.int64, (B,)),
+    "stop_line": (torch.float32, (B, 2, 2)),
+    "stop_rule": (torch.int64, (B,)),
 }
 
 
@@ -59,6 +62,9 @@ def test_collated_batch_matches_the_spec_layout(dm):
         assert tuple(batch[key].shape) == shape, key
     assert len(batch["sample_token"]) == B and isinstance(batch["scene_token"][0], str)
     assert batch["img"].min() >= 0.0 and batch["img"].max() <= 1.0
+    # no synthetic expansion (as in real nuScenes): free driving, no stop line
+    assert (batch["ability"] == spec.ABILITY_NONE).all() and (batch["stop_rule"] == 0).all()
+    assert (batch["stop_line"] == 0).all()
 
 
 def test_split_by_scene_and_val_keeps_scene_order(dm):
