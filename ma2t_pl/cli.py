@@ -12,10 +12,13 @@ from __future__ import annotations
 import argparse
 import dis
 import functools
+import json
 import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from datamodules.spec import SYNTHETIC_SCENES
 
 if TYPE_CHECKING:
     from lightning.pytorch.cli import LightningCLI
@@ -28,7 +31,7 @@ SUBCOMMANDS = {
     "validate": "one pass over the validation split: the clean metrics of a checkpoint",
     "test": "the same over the test loader (the val scenes; nuScenes test has no labels)",
     "predict": "the model's predictions on the val scenes",
-    "data": "generate, preview or verify a nuScenes-format dataroot",
+    "data": "generate, preview, verify or count the scenarios of a nuScenes-format dataroot",
     "baselines": "trivial baselines on the validation split: the numbers a model must beat",
     "evaluate": "clean and attacked evaluation of checkpoints: results.json, table.md/csv",
     "report": "tables and PNG figures from results.json files and training logs",
@@ -103,7 +106,7 @@ def data_main(args: list[str]) -> None:
     sub = parser.add_subparsers(dest="action", required=True)
     gen = sub.add_parser("generate", help="write a synthetic nuScenes-format dataroot")
     gen.add_argument("--out", type=Path, required=True, help="dataroot folder to create")
-    gen.add_argument("--scenes", type=int, default=38, help="number of 20 s scenes")
+    gen.add_argument("--scenes", type=int, default=SYNTHETIC_SCENES, help="number of 20 s scenes")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--image-size", type=int, nargs=2, default=(128, 72), metavar=("W", "H"))
     gen.add_argument("--version", default="v1.0-trainval")
@@ -120,6 +123,12 @@ def data_main(args: list[str]) -> None:
     ver.add_argument("--dataroot", type=Path, required=True)
     ver.add_argument("--version", default="v1.0-trainval")
     ver.add_argument("--workers", type=int, default=1, help="processes decoding the images")
+    sce = sub.add_parser(
+        "scenarios",
+        help="shares of a synthetic dataroot's keyframes by what decides them (ability, cause)",
+    )
+    sce.add_argument("--dataroot", type=Path, required=True)
+    sce.add_argument("--out", type=Path, default=None, help="also write the counts as JSON")
     ns = parser.parse_args(args)
 
     if ns.action == "generate":
@@ -141,6 +150,13 @@ def data_main(args: list[str]) -> None:
 
         out = render_preview(ns.dataroot, ns.index, ns.out, version=ns.version)
         print(f"wrote {out}")
+    elif ns.action == "scenarios":
+        from datamodules.scenario_stats import scenario_stats, stats_table
+
+        stats = scenario_stats(ns.dataroot)
+        print(stats_table(stats))
+        if ns.out is not None:
+            ns.out.write_text(json.dumps(stats, indent=1))
     else:
         from datamodules.verify import verify_dataroot
 

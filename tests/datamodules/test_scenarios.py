@@ -233,3 +233,30 @@ def test_a_bad_label_file_is_refused_naming_the_file_and_field(small_dataroot: P
     bad.write_text(json.dumps(doc))
     with pytest.raises(DatasetFormatError, match="missing field"):
         load_scenario_labels(bad, tokens)
+
+
+def test_ma2t_data_scenarios_counts_every_keyframe_once(small_dataroot: Path, tmp_path, capsys):
+    from ma2t_pl.cli import main
+
+    main(
+        ["data", "scenarios", "--dataroot", str(small_dataroot), "--out", str(tmp_path / "s.json")]
+    )
+    stats = json.loads((tmp_path / "s.json").read_text())
+    records = [
+        r
+        for f in sorted((small_dataroot / "synthetic").glob("*.json"))
+        for r in json.loads(f.read_text())["samples"]
+    ]
+    assert stats["samples"] == len(records) == sum(stats["abilities"].values())
+    assert sum(stats["stop_rules"].values()) == len(records)
+    decided = sum(any(t in CAMERA_TAGS for t in r["tags"]) for r in records)
+    assert stats["camera_decided"] == decided
+    assert "decided by what only the cameras show" in capsys.readouterr().out
+
+
+def test_ma2t_data_scenarios_refuses_a_dataroot_without_labels(tmp_path: Path) -> None:
+    from datamodules.nuscenes_reader import DatasetFormatError
+    from datamodules.scenario_stats import scenario_stats
+
+    with pytest.raises(DatasetFormatError, match="no synthetic expansion files"):
+        scenario_stats(tmp_path)
