@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, PLAN_STEPS
+from datamodules.spec import ABILITIES, ABILITY_NONE, COMMAND_NAMES, KEYFRAME_HZ, PLAN_STEPS
 from ma2t_pl.metrics.planning import horizon_index, plan_l2_errors
 from ma2t_pl.models.losses import masked_l2_loss
 
@@ -29,14 +29,23 @@ HOLDOUT_EVERY = 5  # every fifth training scene picks the blind planner's traini
 MOTION_KEYS = ("gt_boxes", "agent_mask", "agent_fut_traj", "agent_fut_mask")
 
 
-def gather(batches: Iterable[Mapping[str, Any]], keys: tuple[str, ...]) -> dict[str, Tensor]:
-    """Concatenate the given target keys over a loader (images are never kept)."""
+def gather(
+    batches: Iterable[Mapping[str, Any]], keys: tuple[str, ...], optional: tuple[str, ...] = ()
+) -> dict[str, Tensor]:
+    """Concatenate the given target keys over a loader (images are never kept); ``optional``
+    keys are kept where every batch has them (the synthetic scenario labels)."""
 
-    parts: dict[str, list[Tensor]] = {k: [] for k in keys}
+    parts: dict[str, list[Tensor]] = {k: [] for k in keys + optional}
     for batch in batches:
         for k in keys:
             parts[k].append(batch[k].detach().cpu())
-    return {k: torch.cat(v) for k, v in parts.items()}
+        for k in optional:
+            if k in batch:
+                parts[k].append(batch[k].detach().cpu())
+            else:
+                parts.pop(k, None)
+                optional = tuple(o for o in optional if o != k)
+    return {k: torch.cat(v) for k, v in parts.items() if v}
 
 
 def plan_l2_at_steps(pred: Tensor, target: Tensor, mask: Tensor) -> dict[str, float]:
@@ -181,7 +190,17 @@ def blind_planner_report(
     for seed in seeds:
         steps = select_blind_steps(train, seed, max_steps)
         model, _ = fit_blind_planner(train, steps, seed)
-        runs.append(plan_l2_at_steps(model.plan(val), val["ego_fut_traj"], val["ego_fut_mask"]))
+        plan = model.plan(val)
+        run = plan_l2_at_steps(plan, val["ego_fut_traj"], val["ego_fut_mask"])
+        if "ability" in val:  # the synthetic scenario labels: the same figure per ability
+            for k, name in [(ABILITY_NONE, "free"), *enumerate(ABILITIES)]:
+                rows = val["ability"] == k
+                if rows.any():
+                    group = plan_l2_at_steps(
+                        plan[rows], val["ego_fut_traj"][rows], val["ego_fut_mask"][rows]
+                    )
+                    run[f"plan_l2_avg/{name}"] = group["plan_l2_avg"]
+        runs.append(run)
         report[f"blind_seed{seed}_steps"] = float(steps)
         report[f"blind_seed{seed}_plan_l2_avg"] = runs[-1]["plan_l2_avg"]
     for key in runs[0]:
@@ -219,7 +238,7 @@ def baseline_report(
     """
 
     train = gather(train_batches, PLAN_KEYS + ("scene_index",))
-    val = gather(val_batches, PLAN_KEYS + MOTION_KEYS)
+    val = gather(val_batches, PLAN_KEYS + MOTION_KEYS, optional=("ability",))
     if val_samples is not None:
         n = len(val["command"])
         if not 0 < val_samples <= n:
