@@ -208,22 +208,14 @@ class Simulation:
         hit = dist < self.size[veh[vi], 0][:, None] / 2 + CORRIDOR_MARGIN + lat_ext
         gap = d[vi] - self.front[veh[vi]][:, None] - lon_ext
         # the ego, whatever its rank, is an obstacle to anyone it is close ahead of: a slow
-        # ego crossing a junction must not be driven into
+        # ego crossing a junction must not be driven into (two vehicles that block each other
+        # both wait: a standstill, never a collision)
         crossing_ok = (self.rank[j] > self.rank[veh[vi]])[:, None] | (
             ((st.speed[j][:, None] > 1.0) | (j == 0)[:, None]) & (gap < 8.0)
         )
         eligible = (self.kind[j] != VEHICLE)[:, None] | (np.cos(dpsi) > 0.7) | crossing_ok
         pair_gap = np.where(hit & eligible & (gap > -CORRIDOR_OVERLAP), gap, np.inf).min(axis=1)
         np.minimum.at(best, vi, pair_gap)
-        # a crossing vehicle waiting for the ego no longer holds the ego up (no deadlock)
-        first = np.isfinite(pair_gap) & (pair_gap == best[vi])
-        waits_for_ego = np.zeros(len(self.actors), dtype=bool)
-        waits_for_ego[veh[vi[first & (j == 0)]]] = True
-        crossing = np.cos(st.yaw[j] - st.yaw[veh[vi]]) < 0.7
-        release = (vi == 0) & waits_for_ego[j] & crossing & (self.v[j] < 0.5)
-        if release.any():
-            pair_gap[release] = np.inf
-            best[0] = pair_gap[vi == 0].min(initial=np.inf)
         lead = np.isfinite(pair_gap) & (pair_gap == best[vi])
         along = np.cos(st.yaw[j[lead]] - st.yaw[veh[vi[lead]]])
         lead_v[vi[lead]] = np.maximum(st.speed[j[lead]] * along, 0.0)
