@@ -128,7 +128,8 @@ def add_simulator_features(
 
 
 PLANNER_INPUTS: dict[str, Callable[[Mapping[str, Tensor]], Tensor]] = {
-    **{k: v for k, v in PRIVILEGED_INPUTS.items() if k != "lead_future"},  # no futures kept
+    # no futures kept, and the stop-line inputs are the scenario labels' (headroom script)
+    **{k: v for k, v in PRIVILEGED_INPUTS.items() if k in ("blind", "lead", "agents")},
     "route": lambda d: torch.cat([d["ego_status"], d["sim"][:, 3:]], dim=1),
     "blocker": lambda d: torch.cat([d["ego_status"], d["sim"][:, :3]], dim=1),
     "blocker_route": lambda d: torch.cat([d["ego_status"], d["sim"]], dim=1),

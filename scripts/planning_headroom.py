@@ -12,7 +12,10 @@ on held-out training scenes, mean of three seeds):
   know them; it bounds what predicting the lead perfectly would be worth);
 * ``agents``: plus the ``NEAREST_AGENTS`` true agents nearest to the ego, wherever they are
   (position, velocity, presence; nearest first): all a perfect detector and tracker would
-  give a planner, in a form a small MLP can read.
+  give a planner, in a form a small MLP can read;
+* ``stop_line``: plus the next stop line on the route (its distance ahead) and what it demands
+  now (red light, stop sign), from the synthetic expansion: what reading the lights and signs
+  perfectly would give; ``stop_line_lead``: that and ``lead``.
 
 What a frame of the world holds is measured by ``scripts/ego_predictability.py`` (nearly all
 of the ego's future); these fits measure how much of it a planner learns from the training
@@ -38,6 +41,7 @@ LANE_HALF_WIDTH = 1.8  # metres either side of the ego's heading line (lidar x)
 REACH = 60.0  # metres ahead (lidar y)
 NEAREST_AGENTS = 8
 LEAD_KEYS = ("gt_boxes", "agent_mask", "agent_fut_traj", "agent_fut_mask")
+STOP_KEYS = ("stop_line", "stop_rule")
 
 
 def nearest_lead(boxes: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -84,6 +88,16 @@ def lead_future_features(data: Mapping[str, Tensor]) -> Tensor:
     return torch.cat([future.flatten(1), mask], dim=1)
 
 
+def stop_line_features(data: Mapping[str, Tensor]) -> Tensor:
+    """``[N, 3]``: the next stop line's distance ahead / REACH (0 if none) and one-hot what it
+    demands now (red light, stop sign)."""
+    line = data["stop_line"]
+    present = line.abs().sum(dim=(1, 2)) > 0
+    ahead = torch.where(present, line[..., 1].mean(dim=1) / REACH, torch.zeros_like(line[:, 0, 1]))
+    rule = data["stop_rule"]
+    return torch.stack([ahead, (rule == 1).to(line.dtype), (rule == 2).to(line.dtype)], dim=1)
+
+
 PRIVILEGED_INPUTS: dict[str, Callable[[Mapping[str, Tensor]], Tensor]] = {
     "blind": lambda d: d["ego_status"],
     "lead": lambda d: torch.cat([d["ego_status"], lead_features(d)], dim=1),
@@ -91,6 +105,10 @@ PRIVILEGED_INPUTS: dict[str, Callable[[Mapping[str, Tensor]], Tensor]] = {
         [d["ego_status"], lead_features(d), lead_future_features(d)], dim=1
     ),
     "agents": lambda d: torch.cat([d["ego_status"], nearest_agents_features(d)], dim=1),
+    "stop_line": lambda d: torch.cat([d["ego_status"], stop_line_features(d)], dim=1),
+    "stop_line_lead": lambda d: torch.cat(
+        [d["ego_status"], stop_line_features(d), lead_features(d)], dim=1
+    ),
 }
 
 
@@ -120,7 +138,9 @@ def headroom_report(
     """Val planning L2 avg of each privileged planner (mean over ``seeds``) and its gain."""
     fitted = fit_planners(train, val, PRIVILEGED_INPUTS, seeds, max_steps)
     report = {f"{name}_plan_l2_avg": value for name, value in fitted.items()}
-    for name in ("lead", "lead_future", "agents"):
+    for name in PRIVILEGED_INPUTS:
+        if name == "blind":
+            continue
         report[f"{name}_vs_blind"] = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
     return report
 
@@ -150,7 +170,8 @@ def load_splits(
 def main(argv: list[str] | None = None) -> dict[str, float]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_data_arguments(parser)
-    train, val = load_splits(parser.parse_args(argv), PLAN_KEYS + LEAD_KEYS, PLAN_KEYS + LEAD_KEYS)
+    keys = PLAN_KEYS + LEAD_KEYS + STOP_KEYS
+    train, val = load_splits(parser.parse_args(argv), keys, keys)
     report = headroom_report(train, val)
     print(json.dumps(report, indent=2))
     return report

@@ -58,6 +58,16 @@ def test_lead_future_is_that_agents_true_future_over_the_plan_horizon():
     assert (xy[:, 1] * 60).tolist() == pytest.approx([6, 12, 18, 24, 0, 0])
 
 
+def test_stop_line_features_read_the_distance_ahead_and_the_rule():
+    script = load_script("planning_headroom")
+    data = {
+        "stop_line": torch.tensor([[[-3.0, 30.0], [3.0, 30.0]], [[0.0, 0.0], [0.0, 0.0]]]),
+        "stop_rule": torch.tensor([1, 0]),
+    }
+    feats = script.stop_line_features(data)
+    assert feats.tolist() == [[0.5, 1.0, 0.0], [0.0, 0.0, 0.0]]
+
+
 def test_headroom_report_fits_every_planner_and_compares_with_blind():
     script = load_script("planning_headroom")
     train, val = _planning_data(5), _planning_data(2, seed=1)
@@ -68,7 +78,11 @@ def test_headroom_report_fits_every_planner_and_compares_with_blind():
         data["agent_mask"] = torch.ones(n, 3, dtype=torch.bool)
         data["agent_fut_traj"] = torch.zeros(n, 3, 12, 2)
         data["agent_fut_mask"] = torch.ones(n, 3, 12)
+        data["stop_line"] = torch.zeros(n, 2, 2)
+        data["stop_line"][::2, :, 1] = 20.0
+        data["stop_rule"] = torch.zeros(n, dtype=torch.int64)
+        data["stop_rule"][::4] = 1
     report = script.headroom_report(train, val, seeds=(0,), max_steps=600)
-    for name in ("lead", "lead_future", "agents"):
+    for name in ("lead", "lead_future", "agents", "stop_line", "stop_line_lead"):
         expected = report[f"{name}_plan_l2_avg"] / report["blind_plan_l2_avg"] - 1
         assert report[f"{name}_vs_blind"] == pytest.approx(expected)
