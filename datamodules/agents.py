@@ -104,6 +104,12 @@ class Simulation:
     stop sign yields to, by junction). After each step ``ego_cause`` names what bound the
     ego's acceleration (a tag such as ``"red_light"``, ``"pedestrian"``, ``"lead_braking"``;
     ``""`` on a free road) and ``accel`` holds every actor's acceleration.
+
+    By default the ego drives by its IDM like everyone else. After :meth:`set_ego` its pose and
+    speed come from outside (a closed loop's vehicle model) and :meth:`step` leaves them as set;
+    everything else is unchanged: the other road users react to it, its stop lines are served
+    from its arc length ``s`` along its path, and ``ego_cause`` still names what would bind its
+    IDM.
     """
 
     def __init__(
@@ -150,6 +156,7 @@ class Simulation:
         self.rules = StopRules(self.controls, vehicle_paths, ignores, dict(priority or {}))
         self.accel = np.zeros(len(actors))
         self.ego_cause = ""
+        self.ego_pose: tuple[np.ndarray, float] | None = None  # box centre, yaw (set_ego)
 
     def _lookup(self, rows: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position, heading and speed limit on path ``rows`` at arc length ``s`` (broadcast)."""
@@ -164,7 +171,18 @@ class Simulation:
         yaw = self.static[:, 2].copy()
         moving = np.flatnonzero(self.path_index >= 0)
         xy[moving], yaw[moving] = self.path_pose(moving, self.s[moving])
+        if self.ego_pose is not None:
+            xy[0], yaw[0] = self.ego_pose
         return ActorState(xy, yaw, np.where(self.path_index >= 0, self.v, 0.0))
+
+    def set_ego(
+        self, centre: np.ndarray, yaw: float, speed: float, s: float, accel: float = 0.0
+    ) -> None:
+        """Place the ego from outside: its box ``centre`` (x, y), heading, speed, acceleration
+        and ``s``, the arc length of its centre along its own path (what its stop lines are
+        measured from). From now on :meth:`step` no longer moves it."""
+        self.ego_pose = (np.array(centre, dtype=np.float64), float(yaw))
+        self.s[0], self.v[0], self.accel[0] = float(s), max(float(speed), 0.0), float(accel)
 
     def path_pose(self, actors: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Box centre ``[n, 2]`` and heading of moving ``actors`` at arc lengths ``s``.
@@ -263,9 +281,12 @@ class Simulation:
         if free - acc[0] > BINDING_ACCEL or (v[0] < 0.1 and np.isfinite(gap[0])):
             self.ego_cause = self._cause(st, int(blocker[0]), int(line_of[0]))
         new_v = np.maximum(v + acc * dt, 0.0)
+        held = (self.s[0], self.v[0], self.accel[0])
         self.accel[veh] = (new_v - v) / dt
         self.s[veh] += (v + new_v) / 2 * dt
         self.v[veh] = new_v
+        if self.ego_pose is not None:  # moved from outside (set_ego), not by its IDM
+            self.s[0], self.v[0], self.accel[0] = held
         self.rules.update(dt, self.s, self.v, self.front)
         walk = self.walkers
         if len(walk):
