@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datamodules.roads import PATH_EXTENSION, PATH_STEP, Path
-from datamodules.traffic_control import RED, STOP_SIGN, StopControl, StopRules
+from datamodules.traffic_control import GREEN, STOP_SIGN, StopControl, StopRules
 
 VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
 LOOKAHEAD_POINTS = 24
@@ -247,13 +247,17 @@ class Simulation:
 
     def ego_line(self, reach: float = 60.0) -> tuple[int, bool]:
         """The next stop line ahead of the ego within ``reach`` metres (index into
-        ``controls``, -1 if none) and whether it demands a stop now."""
+        ``controls``, -1 if none) and whether the law demands a stop there now (a red light,
+        a yellow the ego stops for, an unserved stop sign; not the reaction time after green)."""
         gap, stop = self.rules.demands(self.time, self.s, self.v, self.front)
         rows = np.flatnonzero((self.rules.actor == 0) & (gap > -0.5) & (gap < reach))
         if len(rows) == 0:
             return -1, False
         r = rows[np.argmin(gap[rows])]
-        return int(self.rules.control[r]), bool(stop[r])
+        control = self.controls[self.rules.control[r]]
+        # the law, not the driver's reaction: a light that has turned green demands nothing
+        lawful = control.kind == STOP_SIGN or control.state(self.time) != GREEN
+        return int(self.rules.control[r]), bool(stop[r]) and lawful
 
     def step(self, dt: float, ego_xy: np.ndarray) -> None:
         st = self.state()
@@ -322,7 +326,7 @@ class Simulation:
             control = self.controls[self.rules.control[line]]
             if control.kind == STOP_SIGN:
                 return "stop_sign"
-            return "red_light" if control.state(self.time) == RED else "yellow_light"
+            return f"{control.state(self.time)}_light"  # green: reacting to the change
         if blocker < 0:
             return "curve"
         actor = self.actors[blocker]

@@ -54,6 +54,7 @@ CATALOGUE: dict[str, str] = {
 ABILITY_OF_TAG: dict[str, str] = {
     "red_light": "traffic_signs",
     "yellow_light": "traffic_signs",
+    "green_light": "traffic_signs",  # still standing in the reaction time after green
     "stop_sign": "traffic_signs",
     "red_light_runner": "emergency_brake",
     "pedestrian": "emergency_brake",

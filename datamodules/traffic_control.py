@@ -9,10 +9,11 @@ they control, high enough that the front camera still sees them from the stop li
 junction puts stop signs on the route's axis only: the crossroad has priority.
 
 The rule (:class:`StopRules`) turns a line into a standing obstacle at the line for the IDM
-while it demands a stop: on red; on yellow unless the vehicle could not stop comfortably when
-the yellow began (a decision kept until the line is passed); at a stop sign until the vehicle
-has stood at the line for ``STOP_SIGN_WAIT`` seconds and the crossroad is clear of traffic that
-would reach the junction within ``GAP_ACCEPTANCE`` seconds.
+while it demands a stop. Drivers react to a light ``REACTION_TIME`` after it changes: they
+stop on red; on yellow unless they cannot stop comfortably when they see it turn (a decision
+kept until the line is passed); and stand for that long after it turns green. At a stop sign
+the line holds until the vehicle has stood at it for ``STOP_SIGN_WAIT`` seconds and no
+priority traffic would reach the junction within ``GAP_ACCEPTANCE`` seconds.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ TRAFFIC_LIGHT, STOP_SIGN = "TRAFFIC_LIGHT", "STOP_SIGN"
 YELLOW_TIME = 3.0  # s
 ALL_RED_TIME = 1.0  # s
 YELLOW_STOP_DECEL = 3.5  # m/s^2: at the yellow onset, stop if this deceleration suffices
+# s between a light's change and the drivers' reaction to it (a human's, about 1 s): for that
+# long the camera shows the new colour while the ego still drives by the old one
+REACTION_TIME = 1.0
 STOP_SIGN_WAIT = 1.0  # s standing at the line before a stop sign is served
 STOP_LINE_SETBACK = 3.0  # m from the square: room for a long vehicle turning out of it
 STOPPED_SPEED = 0.2  # m/s
@@ -286,15 +290,15 @@ class StopRules:
             if control.kind == STOP_SIGN:
                 stop[r] = not self.served[r]
                 continue
-            state = control.state(t)
-            if state == GREEN:
+            seen = control.state(t - REACTION_TIME)  # what the driver has reacted to by now
+            if seen == GREEN:
                 self.going[r] = False
-            elif state == YELLOW and not self.going[r]:
+            elif seen == YELLOW and not self.going[r]:
                 speed = v[self.actor[r]]
                 can_stop = gap[r] > speed**2 / (2 * YELLOW_STOP_DECEL) + 0.5
                 self.going[r] = not can_stop
                 stop[r] = can_stop
-            elif state == RED:
+            elif seen == RED:
                 stop[r] = not self.going[r]
         return gap, stop
 

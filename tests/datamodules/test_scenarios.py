@@ -37,7 +37,6 @@ def _rule_breaks(sim: Simulation, steps: int) -> tuple[list[str], int]:
             if 0 < gap_before[k] < 5.0 and sim.v[0] < 0.1 and state == RED:
                 stood_at_red.add(r)
         served = rules.served[mine].copy()
-        going = rules.going[mine].copy()
         time = sim.time
         sim.step(1.0 / SIM_HZ, sim.state().xy[0])
         gap_after = rules.s_line[mine] - sim.s[0] - sim.front[0]
@@ -47,8 +46,8 @@ def _rule_breaks(sim: Simulation, steps: int) -> tuple[list[str], int]:
             if control.kind == STOP_SIGN:
                 if not served[k]:
                     breaks.append(f"{control.token}: stop sign not served at t={time:.1f}")
-            elif control.state(time) == RED or (control.state(time) == YELLOW and not going[k]):
-                breaks.append(f"{control.token}: crossed on {control.state(time)} at t={time:.1f}")
+            elif control.state(time) == RED:
+                breaks.append(f"{control.token}: crossed on red at t={time:.1f}")
             elif r in stood_at_red and control.state(time) == GREEN:
                 waited_then_went += 1
     return breaks, waited_then_went
