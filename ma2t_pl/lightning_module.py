@@ -26,6 +26,7 @@ from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path, load_model_weights
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.metrics import build_metrics
 from ma2t_pl.randomness import seeded
+from ma2t_pl.resume import DeferredSignal, normalise
 
 
 class DrivingModule(LightningModule):
@@ -71,6 +72,7 @@ class DrivingModule(LightningModule):
         self.module_names: tuple[str, ...] = tuple(model.module_names)
         self.loss_weights: dict[str, float] = {name: 1.0 for name in self.module_names}
         self.skipped_steps = 0
+        self._requeue_signal = DeferredSignal()
         if init_checkpoint is not None:
             load_model_weights(self.model, Path(init_checkpoint))
         self._freeze(freeze)
@@ -199,6 +201,30 @@ class DrivingModule(LightningModule):
                 f"checkpoint holds a {saved}, but the configured model is a "
                 f"{class_path(self.model)}: choose a checkpoint of the same architecture"
             )
+        # Lightning reads the loop state after this hook: an end-of-epoch checkpoint resumes
+        # at the next epoch's start (ma2t_pl.resume).
+        normalise(checkpoint)
+
+    # ------------------------------------------------- exact hpc checkpoints (ma2t_pl.resume)
+    def on_train_start(self) -> None:
+        self._requeue_signal.install(self.trainer)
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        self._requeue_signal.at_safe_point(self.trainer)
+
+    def on_validation_end(self) -> None:
+        if not self.trainer.sanity_checking:
+            self._requeue_signal.at_safe_point(self.trainer)
+
+    def on_train_epoch_end(self) -> None:
+        self._requeue_signal.at_safe_point(self.trainer)
+
+    def on_train_end(self) -> None:
+        self._requeue_signal.at_safe_point(self.trainer)
+        self._requeue_signal.uninstall()
+
+    def teardown(self, stage: str) -> None:
+        self._requeue_signal.uninstall()
 
     def _freeze(self, prefixes: Sequence[str]) -> None:
         names = [n for n, _ in self.model.named_parameters()]
