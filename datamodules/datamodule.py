@@ -188,8 +188,7 @@ class SceneBlockSampler(DistributedSampler):
         super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
         lengths = np.array(dataset.scene_lengths)
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        total = max(int(lengths.sum()), 1)
-        owner = np.minimum(((starts + lengths / 2) * num_replicas) // total, num_replicas - 1)
+        owner = self.owners(dataset.scene_lengths, num_replicas)
         self.indices = [
             int(i)
             for s, start in enumerate(starts)
@@ -198,6 +197,38 @@ class SceneBlockSampler(DistributedSampler):
         ]
         self.num_samples = len(self.indices)
         self.total_size = int(lengths.sum())
+
+    @staticmethod
+    def owners(scene_lengths: Sequence[int], num_replicas: int) -> np.ndarray:
+        """The rank of every scene."""
+        lengths = np.array(scene_lengths, dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        total = max(int(lengths.sum()), 1)
+        owner = ((starts + lengths / 2) * num_replicas) // total
+        return np.minimum(owner, num_replicas - 1).astype(np.int64)
+
+    @classmethod
+    def check_every_rank_has_data(cls, dataset: NuScenesSamples, num_replicas: int) -> None:
+        """Raise, on every rank alike, when some rank would get no eval sample.
+
+        Lightning refuses a zero-length eval loader on one rank only ("DataLoader within local
+        rank has zero length") and the other ranks then die waiting for it; this check uses
+        nothing rank-specific, so all ranks stop at once with the same message.
+        """
+        owner = cls.owners(dataset.scene_lengths, num_replicas)
+        lengths = np.array(dataset.scene_lengths, dtype=np.int64)
+        samples = [int(lengths[owner == r].sum()) for r in range(num_replicas)]
+        empty = [r for r, n in enumerate(samples) if n == 0]
+        if empty:
+            scenes = len(dataset.scene_lengths)
+            raise ValueError(
+                f"DDP with {num_replicas} processes (trainer.devices x trainer.num_nodes) gives "
+                f"each rank whole val scenes, but the val split has {scenes} scene(s) "
+                f"({len(dataset)} samples), which leave rank(s) {empty} without a val batch: "
+                f"give the val split at least {num_replicas} scenes (data.val_scenes with "
+                "data.split: tail), validate or evaluate on fewer devices, or turn a fit's "
+                "validation off (--trainer.limit_val_batches 0)"
+            )
 
     def __iter__(self) -> Iterator[int]:
         return iter(self.indices)
@@ -493,6 +524,7 @@ class NuScenesDataModule(LightningDataModule):
             sampler = ResumableSampler(dataset, world, rank, seed=seed)
             loader_class = ResumableLoader
         elif world > 1:
+            SceneBlockSampler.check_every_rank_has_data(dataset, world)
             sampler = SceneBlockSampler(dataset, world, rank)
         return loader_class(
             dataset,

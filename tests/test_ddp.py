@@ -7,6 +7,7 @@ here as a subprocess; each rank of each mode reports what it gathered from both 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -56,3 +57,61 @@ def test_modes_without_dwaa_keep_unit_weights(reports: dict, mode: str):
     report = reports[mode, 0]
     assert report["dwaa_updates"] is None
     assert set(report["loss_weights"].values()) == {1.0}
+
+
+class _Scenes:
+    """A stand-in val dataset: only its scene lengths matter to the DDP check."""
+
+    def __init__(self, lengths: list[int]) -> None:
+        self.scene_lengths = lengths
+
+    def __len__(self) -> int:
+        return sum(self.scene_lengths)
+
+
+@pytest.mark.parametrize(
+    ("lengths", "world", "empty"),
+    [([4], 2, [0]), ([4, 4], 2, None), ([4, 4], 3, [1]), ([3, 3, 3], 2, None), ([4], 1, None)],
+)
+def test_val_check_names_the_ranks_left_without_a_batch(lengths, world, empty):
+    from datamodules.datamodule import SceneBlockSampler
+
+    dataset = _Scenes(lengths)
+    if empty is None:
+        SceneBlockSampler.check_every_rank_has_data(dataset, world)
+        return
+    with pytest.raises(ValueError, match="data.val_scenes") as err:
+        SceneBlockSampler.check_every_rank_has_data(dataset, world)
+    assert f"rank(s) {empty}" in str(err.value) and f"DDP with {world} processes" in str(err.value)
+
+
+def test_two_process_fit_on_a_one_scene_val_split_stops_with_one_clear_message(
+    small_dataroot: Path, tmp_path: Path
+):
+    """Both ranks of ``ma2t fit`` (2-process DDP, validation on, one val scene) stop before the
+    first step with the check's message, not Lightning's zero-length error or a dead peer."""
+    (tmp_path / "overrides.yaml").write_text(
+        "trainer:\n  logger: false\n  enable_progress_bar: false\n  callbacks: []\n"
+        "  limit_val_batches: 1\n  num_sanity_val_steps: 0\n"
+        "model:\n  model:\n    class_path: ma2t_pl.models.UniADMini\n"
+        "    init_args: {dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}\n"
+    )
+    config = SCRIPT.parents[1] / "configs" / "vanilla_uniad_mini.yaml"
+    cmd = [
+        sys.executable, "-m", "ma2t_pl", "fit", f"--config={config}",
+        f"--config={tmp_path / 'overrides.yaml'}", f"--data.dataroot={small_dataroot}",
+        "--data.version=v1.0-mini", "--data.val_scenes=1", "--data.batch_size=1",
+        "--data.num_workers=0", f"--data.cache_dir={tmp_path / 'cache'}",
+        "--trainer.max_steps=2", f"--trainer.default_root_dir={tmp_path}",
+        "--trainer.accelerator=cpu", "--trainer.strategy=ddp", "--trainer.devices=2",
+    ]  # fmt: skip
+    done = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(SCRIPT.parents[1])},
+    )  # fmt: skip
+    out = done.stdout + done.stderr
+    assert done.returncode != 0
+    assert "zero length" not in out and "Traceback" not in out, out[-3000:]
+    assert out.count("leave rank(s) [0] without a val batch") == 2, out[-3000:]  # both ranks
+    assert "data.val_scenes" in out
+    assert not list(tmp_path.glob("**/*.ckpt")), "a step ran before the check"

@@ -82,7 +82,6 @@ def test_attacks_change_the_numbers(report: dict, run: str):
 def test_ddp_misuses_fail_with_a_clear_error(report: dict):
     errors = report["errors"]
     assert errors["limit_batches"].startswith("limit_batches=1 with 2 processes")
-    assert (
-        "rank(s) [0] of 2 get no val batches (val batches per rank: [0, 1])"
-        in (errors["empty_rank"])
-    )
+    # the datamodule refuses first, on every rank, when it hands out the val loader
+    assert "leave rank(s) [0] without a val batch" in errors["empty_rank"]
+    assert "data.val_scenes" in errors["empty_rank"]
