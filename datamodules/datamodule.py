@@ -98,11 +98,17 @@ class NuScenesSamples(Dataset):
 
     ``history=T`` adds the previous ``T`` keyframes of the same scene, nearest first (``prev_*``
     keys of the spec), for temporal models; before a scene's first frame that frame repeats
-    itself with ``prev_valid`` False.
+    itself with ``prev_valid`` False. ``frame_stride=k`` keeps every k-th sample of each scene
+    (its history still comes from every keyframe).
     """
 
     def __init__(
-        self, folder: Path, scenes: Sequence[dict[str, Any]], grid: BEVGrid, history: int = 0
+        self,
+        folder: Path,
+        scenes: Sequence[dict[str, Any]],
+        grid: BEVGrid,
+        history: int = 0,
+        frame_stride: int = 1,
     ) -> None:
         if not 0 <= history <= MAX_HISTORY:
             raise ValueError(
@@ -113,12 +119,16 @@ class NuScenesSamples(Dataset):
         self.grid = grid
         self.history = history
         self.arrays = [cache.load_npz(self.folder / s["targets"]) for s in self.scenes]
-        self.index = [(k, f) for k, s in enumerate(self.scenes) for f in range(s["samples"])]
+        if frame_stride < 1:
+            raise ValueError(f"data.val_stride must be >= 1, got {frame_stride}")
+        self.index = [
+            (k, f) for k, s in enumerate(self.scenes) for f in range(0, s["samples"], frame_stride)
+        ]
         self._images: dict[int, np.ndarray] = {}
 
     @property
     def scene_lengths(self) -> list[int]:
-        return [s["samples"] for s in self.scenes]
+        return [sum(k == scene for k, _ in self.index) for scene in range(len(self.scenes))]
 
     def __len__(self) -> int:
         return len(self.index)
@@ -329,6 +339,9 @@ class NuScenesDataModule(LightningDataModule):
             train on synthetic scenes (``dataroot: null`` always generates into the cache).
         history: previous keyframes per sample (0 to MAX_HISTORY; a model with ``history: T``
             needs ``T``).
+        val_stride: keep every ``val_stride``-th sample of each val scene (1: all), so a short
+            evaluation still covers every val scene and its scenarios instead of the first
+            batches' one scene.
     """
 
     def __init__(
@@ -342,6 +355,7 @@ class NuScenesDataModule(LightningDataModule):
         cache_dir: str | None = None,
         split: str = "tail",
         val_scenes: int = 8,
+        val_stride: int = 1,
         generate_if_missing: bool = False,
         synthetic_scenes: int = SYNTHETIC_SCENES,
         seed: int = 0,
@@ -356,6 +370,8 @@ class NuScenesDataModule(LightningDataModule):
             raise ValueError(f"split must be 'tail' or 'official', got {split!r}")
         if len(image_size) != 2 or min(image_size) <= 0:
             raise ValueError(f"image_size must be (width, height) > 0, got {image_size}")
+        if val_stride < 1:
+            raise ValueError(f"data.val_stride must be >= 1, got {val_stride}")
         if batch_size < 1 or num_workers < 0:
             raise ValueError("batch_size must be >= 1 and num_workers >= 0")
         self.version = version
@@ -366,6 +382,7 @@ class NuScenesDataModule(LightningDataModule):
         self.cache_root = Path(cache_dir) if cache_dir else cache.default_cache_root()
         self.split = split
         self.val_scenes = val_scenes
+        self.val_stride = val_stride
         self.synthetic_scenes = synthetic_scenes
         self.seed = seed
         self.history = history
@@ -510,7 +527,7 @@ class NuScenesDataModule(LightningDataModule):
         assert manifest is not None
         train, val = self._split(manifest["scenes"])
         self.train_set = NuScenesSamples(folder, train, self.grid, self.history)
-        self.val_set = NuScenesSamples(folder, val, self.grid, self.history)
+        self.val_set = NuScenesSamples(folder, val, self.grid, self.history, self.val_stride)
 
     def _loader(self, dataset: NuScenesSamples | None, train: bool) -> DataLoader:
         if dataset is None:

@@ -36,6 +36,7 @@ SUBCOMMANDS = {
     "evaluate": "clean and attacked evaluation of checkpoints: results.json, table.md/csv",
     "report": "tables and PNG figures from results.json files and training logs",
     "experiment": "train, evaluate and tabulate one of the paper's experiments (resumable)",
+    "closed-loop": "drive routes of the synthetic world, scored as Bench2Drive (table.md, GIF)",
 }
 DEBUG_ENV = "MA2T_DEBUG"
 # Exception types the project raises, with a message for the user, when it checks its input.
@@ -178,6 +179,12 @@ def baselines_main(args: list[str]) -> dict[str, float]:
     parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
     parser.add_argument("--version", default="v1.0-trainval")
     parser.add_argument("--val-scenes", type=int, default=8)
+    parser.add_argument(
+        "--val-stride",
+        type=int,
+        default=1,
+        help="judge on every k-th sample of each val scene (data.val_stride; default 1: all)",
+    )
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--out", type=Path, default=None, help="also write the numbers as JSON")
     parser.add_argument(
@@ -209,6 +216,7 @@ def baselines_main(args: list[str]) -> dict[str, float]:
         dataroot=ns.dataroot,
         version=ns.version,
         val_scenes=ns.val_scenes,
+        val_stride=ns.val_stride,
         cache_dir=ns.cache_dir,
         num_workers=0,
         batch_size=32,
@@ -247,12 +255,19 @@ def experiment_main(args: list[str]) -> dict[str, Any]:
     return run(args)
 
 
+def closed_loop_main(args: list[str]) -> dict[str, Any]:
+    from ma2t_pl.closed_loop.cli import closed_loop_main as run
+
+    return run(args)
+
+
 COMMANDS = {
     "data": data_main,
     "baselines": baselines_main,
     "evaluate": evaluate_main,
     "report": report_main,
     "experiment": experiment_main,
+    "closed-loop": closed_loop_main,
 }
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +25,19 @@ from ma2t_pl.evaluation.runner import (
     parse_attacks,
     unique_names,
 )
+from ma2t_pl.evaluation.white_box import STEP_RULES
 
 DEFAULT_ATTACKS = "clean,fgsm,mifgsm,pgd_linf,pgd_l2,pgd_l1,autoattack"
-DATA_OPTIONS = ("dataroot", "version", "val_scenes", "batch_size", "num_workers", "cache_dir")
+DATA_OPTIONS = (
+    "dataroot",
+    "version",
+    "val_scenes",
+    "val_stride",
+    "batch_size",
+    "num_workers",
+    "cache_dir",
+)
+INT_OPTIONS = ("val_scenes", "val_stride", "batch_size", "num_workers")
 
 
 def _positive(text: str) -> int:
@@ -53,12 +64,23 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--adaptive", default="", help="module_wise,sub_loss,plan_targeted")
     p.add_argument("--corruptions", default="", help="e.g. contrast:1-5,snow:3")
     p.add_argument("--objective", default="total", choices=OBJECTIVES)
-    p.add_argument("--steps", type=_positive, default=None, help="attack steps (default 5)")
-    p.add_argument("--restarts", type=_positive, default=None, help="restarts (default 5)")
+    p.add_argument(
+        "--protocol",
+        default="madry",
+        choices=STEP_RULES,
+        help="PGD step rule: madry (2.5 eps/K, K=10, the default) or paper (eps/K, K=5)",
+    )
+    p.add_argument("--steps", type=_positive, default=None, help="PGD steps K (protocol's)")
+    p.add_argument("--apgd-steps", type=_positive, default=None, help="APGD iterations (100)")
+    p.add_argument("--restarts", type=_positive, default=None, help="restarts (5, APGD 1)")
     p.add_argument("--square-queries", type=_positive, default=None, help="Square query budget")
     p.add_argument("--limit-batches", type=_positive, default=None, help="val batches to use")
     p.add_argument("--transfer-from", type=Path, nargs="+", default=None, help="source ckpt(s)")
-    p.add_argument("--sanity", action="store_true", help="run the attack sanity checks")
+    p.add_argument(
+        "--sanity",
+        action="store_true",
+        help="run the attack sanity checks and a reference PGD; exit 1 if the PGD beats them",
+    )
     p.add_argument("--figure", action="store_true", help="draw sample.png: clean/attacked/defended")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0)
@@ -104,9 +126,7 @@ def data_settings(ns: argparse.Namespace) -> dict[str, Any]:
     for option in DATA_OPTIONS:
         value = getattr(ns, option)
         if value is not None:
-            data[option] = (
-                int(value) if option in ("val_scenes", "batch_size", "num_workers") else value
-            )
+            data[option] = int(value) if option in INT_OPTIONS else value
     return data
 
 
@@ -135,7 +155,9 @@ def evaluate_main(args: list[str]) -> dict[str, Any]:
         devices=devices,
         progress=not ns.no_progress,
     )
-    settings = AttackSettings(ns.steps, ns.restarts, ns.square_queries, ns.objective, ns.seed)
+    settings = AttackSettings(
+        ns.steps, ns.restarts, ns.square_queries, ns.objective, ns.seed, ns.protocol, ns.apgd_steps
+    )
     results = evaluate(
         dict(zip(names, ns.ckpt, strict=True)),
         NuScenesDataModule(**data_settings(ns)),
@@ -153,7 +175,22 @@ def evaluate_main(args: list[str]) -> dict[str, Any]:
         (ns.out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
         written = write_tables(results, ns.out)
         print(f"wrote {ns.out / 'results.json'}, " + ", ".join(str(p) for p in written))
+    beaten = [c for c in results.get("sanity") or [] if reference_failed(c)]
+    if beaten:
+        for check in beaten:
+            print(f"ma2t evaluate: SANITY CHECK FAILED: {check['detail']}", file=sys.stderr)
+        print(
+            "ma2t evaluate: the evaluation is weaker than a plain PGD, so its numbers overstate "
+            "robustness (results written; raise --steps/--restarts or use --protocol madry)",
+            file=sys.stderr,
+        )
+        raise SystemExit(1)
     return results
+
+
+def reference_failed(check: dict[str, Any]) -> bool:
+    """A failed ``reference_pgd`` sanity check (:func:`ma2t_pl.evaluation.sanity.reference_check`)."""
+    return check["name"].startswith("reference_pgd") and not check["passed"]
 
 
 def report_main(args: list[str]) -> list[Path]:

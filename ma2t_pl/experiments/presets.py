@@ -3,7 +3,8 @@
 ``tiny`` exists for the smoke test: a generated 3-scene dataroot of 8 samples each (so the val
 scene has samples with a 3 s future), tiny models, two batches per epoch. ``small`` is the
 UniAD-mini main table in about an hour on 2 CPU cores: default data, fine-tunes on a part of
-each epoch, evaluation on the first val batches with one restart. ``paper`` is the paper's
+each epoch, validation and evaluation on every third sample of each val scene (all scenes and
+their scenarios, not the first batches' one scene) with one restart. ``paper`` is the paper's
 protocol at our scale: both models, three seeds, whole epochs, the whole val split, five
 restarts.
 """
@@ -45,6 +46,7 @@ class Preset:
     quick_vanilla: Schedule
     quick_finetune: Schedule
     val_scenes: int = 8
+    val_stride: int = 1  # every k-th sample of each val scene, in validation and evaluation
     batch_size: int = 4
     num_workers: int = 2
     generated: GeneratedData | None = None
@@ -69,6 +71,7 @@ class Preset:
             "batch_size": self.batch_size,
             "num_workers": self.num_workers,
             "val_scenes": self.val_scenes,
+            "val_stride": self.val_stride,
         }
         if self.generated is not None:
             data["image_size"] = list(self.generated.image_size)
@@ -109,8 +112,9 @@ PRESETS: dict[str, Preset] = {
         finetune=Schedule(3, 60),
         quick_vanilla=Schedule(5, 100),
         quick_finetune=Schedule(1, 80),
-        train_val_batches=20,
-        eval_batches=8,
+        val_stride=3,  # 107 samples spread over all 8 val scenes and their scenarios
+        train_val_batches=1.0,
+        eval_batches=1.0,
         attack_restarts=1,
         square_queries=20,
         dwaa_interval=20,

@@ -259,3 +259,23 @@ def test_ma2t_data_scenarios_refuses_a_dataroot_without_labels(tmp_path: Path) -
 
     with pytest.raises(DatasetFormatError, match="no synthetic expansion files"):
         scenario_stats(tmp_path)
+
+
+def test_a_val_stride_keeps_every_kth_sample_of_every_val_scene(small_dataroot: Path, tmp_path):
+    from datamodules.datamodule import NuScenesDataModule
+    from tests.conftest import SMALL_IMAGE_SIZE
+
+    dm = NuScenesDataModule(
+        str(small_dataroot), "v1.0-mini", image_size=SMALL_IMAGE_SIZE, batch_size=4,
+        num_workers=0, cache_dir=str(tmp_path), val_scenes=1, val_stride=3,
+    )  # fmt: skip
+    dm.prepare_data()
+    dm.setup("validate")
+    frames = [(int(b["scene_index"][i]), int(b["frame_index"][i])) for b in dm.val_dataloader()
+              for i in range(len(b["frame_index"]))]  # fmt: skip
+    assert frames == [(1, 0), (1, 3)]  # the val scene's four samples, every third
+    assert dm.val_set.scene_lengths == [2]
+    with pytest.raises(ValueError, match="val_stride"):
+        NuScenesDataModule(
+            str(small_dataroot), "v1.0-mini", val_stride=0, cache_dir=str(tmp_path)
+        ).setup()
