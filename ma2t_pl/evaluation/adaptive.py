@@ -8,7 +8,9 @@ Built on the training adversary (:func:`ma2t_pl.adversary.pgd_attack`) with the 
 - ``plan_targeted``: every point on the planning loss (``"plan"``).
 
 Budgets: l-inf :data:`ADAPTIVE_FEATURE_EPS` (the paper's 0.2) at every feature point and the
-white-box image default (l-inf 8/255) at image points; 5 iterations of ``eps / 5``, random start.
+white-box image default (l-inf 8/255) at image points; random start; ``K`` iterations of the
+evaluation's step rule at every point (:mod:`white_box`): ``2.5 eps / K`` with ``K = 10`` by
+default (Madry et al.), or the paper's protocol, ``eps / K`` with ``K = 5``.
 Damage per sample is the total loss for ``module_wise`` and ``sub_loss`` and the planning loss
 for ``plan_targeted`` (per-sample evaluation as in :mod:`objectives`). With several restarts the
 noise of all points is kept together per sample from the restart with the highest damage.
@@ -28,7 +30,13 @@ from ma2t_pl.adversary.pgd import pgd_attack
 from ma2t_pl.evaluation.objectives import damage_evaluator
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import ImageBudget, clean_images
-from ma2t_pl.evaluation.white_box import DEFAULT_STEPS, check_counts
+from ma2t_pl.evaluation.white_box import (
+    DEFAULT_STEP_RULE,
+    StepRule,
+    check_counts,
+    default_steps,
+    step_size,
+)
 from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.randomness import seeded
 
@@ -56,21 +64,29 @@ def adaptive_config(
     kind: str,
     image_budget: ImageBudget,
     feature_eps: float = ADAPTIVE_FEATURE_EPS,
-    steps: int = DEFAULT_STEPS,
+    steps: int | None = None,
+    step_rule: StepRule = DEFAULT_STEP_RULE,
 ) -> AdversaryConfig:
-    """The :class:`AdversaryConfig` of adaptive attack ``kind`` on all of ``model``'s points."""
+    """The :class:`AdversaryConfig` of adaptive attack ``kind`` on all of ``model``'s points,
+    with the step of ``step_rule`` at every point (``steps`` default: the rule's ``K``)."""
     if kind not in ADAPTIVE_ATTACKS:
         raise ValueError(
             f"adaptive attack must be one of {', '.join(ADAPTIVE_ATTACKS)}, got {kind!r}"
         )
+    steps = default_steps(step_rule) if steps is None else steps
     points = {}
     for point in model.injection_points:
         if point.kind == "image":
             points[point.name] = PointBudget(
-                image_budget.norm, image_budget.eps, l1_sparsity=image_budget.l1_sparsity
+                image_budget.norm,
+                image_budget.eps,
+                step_size(image_budget.eps, steps, step_rule),
+                l1_sparsity=image_budget.l1_sparsity,
             )
         else:
-            points[point.name] = PointBudget("linf", feature_eps)
+            points[point.name] = PointBudget(
+                "linf", feature_eps, step_size(feature_eps, steps, step_rule)
+            )
     return AdversaryConfig(points=points, steps=steps, objective=ADAPTIVE_ATTACKS[kind])
 
 
@@ -81,16 +97,18 @@ def adaptive_attack(
     *,
     image_budget: ImageBudget | None = None,
     feature_eps: float = ADAPTIVE_FEATURE_EPS,
-    steps: int = DEFAULT_STEPS,
+    steps: int | None = None,
     restarts: int = 1,
     weights: Mapping[str, float] | None = None,
     seed: int = 0,
+    step_rule: StepRule = DEFAULT_STEP_RULE,
 ) -> AdaptiveOutput:
     """Run adaptive attack ``kind``; ``weights`` weigh the total loss (None: all ones)."""
+    steps = default_steps(step_rule) if steps is None else steps
     check_counts(steps, restarts)
     clean = clean_images(dict(batch))
     budget = image_budget or ImageBudget.default("linf", clean)
-    config = adaptive_config(model, kind, budget, feature_eps, steps)
+    config = adaptive_config(model, kind, budget, feature_eps, steps, step_rule)
     objective = "plan" if kind == "plan_targeted" else "total"
     with attack_mode(model):
         evaluate = damage_evaluator(model, batch, objective, weights)

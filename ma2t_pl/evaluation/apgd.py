@@ -18,6 +18,14 @@ sample over all iterates and restarts is returned; restarts start at random poin
 (the norms' ``random_init``). The objective is a per-sample loss (total or planning), not
 AutoAttack's classification margin. l1 would need the sparse APGD of Croce & Hein (2021) and is
 not offered.
+
+Iterations: :data:`APGD_STEPS` (100) and one restart by default, AutoAttack's own setting. The
+schedule is made for that horizon: at 5 to 50 iterations its first steps of ``2 eps`` bounce
+between corners of the ball and the halvings come too late: on small untrained UniAD-mini and
+VAD-mini models it did less damage than PGD with Madry's steps and the same iteration count in
+22 of 40 cases (two models, two batches, both objectives, 5 to 50 steps), by up to 7 %; at 100
+iterations it did more in all 8 cases, by 1.8 % on average
+(``tests/evaluation/test_apgd_strength.py``).
 """
 
 from __future__ import annotations
@@ -40,17 +48,14 @@ from ma2t_pl.evaluation.threat import (
     clean_images,
     clip_to_pixels,
 )
-from ma2t_pl.evaluation.white_box import (
-    DEFAULT_RESTARTS,
-    DEFAULT_STEPS,
-    check_counts,
-    resolve_budget,
-)
+from ma2t_pl.evaluation.white_box import check_counts, resolve_budget
 from ma2t_pl.randomness import seeded
 
 MOMENTUM = 0.75
 RHO = 0.75
 INITIAL_STEP = 2.0
+APGD_STEPS = 100
+APGD_RESTARTS = 1
 
 
 def checkpoints(steps: int) -> list[int]:
@@ -144,8 +149,8 @@ def apgd(
     batch: Mapping[str, Any],
     budget: ImageBudget | None = None,
     *,
-    steps: int = DEFAULT_STEPS,
-    restarts: int = DEFAULT_RESTARTS,
+    steps: int = APGD_STEPS,
+    restarts: int = APGD_RESTARTS,
     objective: ObjectiveName = "total",
     weights: Mapping[str, float] | None = None,
     seed: int = 0,

@@ -4,10 +4,13 @@ Every entry of :data:`ATTACKS` has the signature ``attack(model, batch, budget=N
 restarts, objective="total", weights=None, seed=0) -> AttackOutput``; ``budget=None`` is the
 evaluation default of the attack's norm for the batch's image shape (:mod:`threat`).
 
-``autoattack`` (Croce & Hein 2020, adapted to regression): APGD on the total loss, APGD on the
-planning loss and Square on ``objective``, each with its own default-sized run; every member's
-result is scored on ``objective`` and per sample the perturbation with the highest value wins.
-Members use the same seed. With an l2 budget the ensemble is the two APGD runs (Square is l-inf).
+``autoattack`` (Croce & Hein 2020, adapted to regression): APGD on the total loss and on the
+planning loss (AutoAttack's 100 iterations, one restart), Square on ``objective`` and PGD on
+``objective`` (``steps``, ``restarts`` and ``step_rule`` as the PGD column's); every member's
+result is scored on ``objective`` and per sample the perturbation with the highest value wins,
+so per sample the ensemble does at least the damage of each member, PGD included. Members use
+the same seed. With an l2 budget Square is left out (it is l-inf); with l1 the APGD runs too
+(APGD has no l1), leaving PGD.
 """
 
 from __future__ import annotations
@@ -18,16 +21,18 @@ from typing import Any
 import torch
 
 from ma2t_pl.adversary.attack_mode import attack_mode
-from ma2t_pl.evaluation.apgd import apgd
+from ma2t_pl.evaluation.apgd import APGD_RESTARTS, APGD_STEPS, apgd
 from ma2t_pl.evaluation.objectives import ObjectiveName, damage_evaluator
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.square import DEFAULT_QUERIES, square
 from ma2t_pl.evaluation.threat import IMAGE_POINT, AttackOutput, ImageBudget, clean_images
 from ma2t_pl.evaluation.white_box import (
     DEFAULT_RESTARTS,
-    DEFAULT_STEPS,
+    DEFAULT_STEP_RULE,
+    StepRule,
     fgsm,
     mifgsm,
+    pgd,
     pgd_l1,
     pgd_l2,
     pgd_linf,
@@ -43,8 +48,8 @@ def _apgd_on(fixed: ObjectiveName) -> Attack:
         batch: Mapping[str, Any],
         budget: ImageBudget | None = None,
         *,
-        steps: int = DEFAULT_STEPS,
-        restarts: int = DEFAULT_RESTARTS,
+        steps: int = APGD_STEPS,
+        restarts: int = APGD_RESTARTS,
         objective: ObjectiveName = fixed,
         weights: Mapping[str, float] | None = None,
         seed: int = 0,
@@ -76,21 +81,40 @@ def autoattack(
     batch: Mapping[str, Any],
     budget: ImageBudget | None = None,
     *,
-    steps: int = DEFAULT_STEPS,
+    steps: int | None = None,
     restarts: int = DEFAULT_RESTARTS,
     objective: ObjectiveName = "total",
     weights: Mapping[str, float] | None = None,
     seed: int = 0,
     square_queries: int = DEFAULT_QUERIES,
+    step_rule: StepRule = DEFAULT_STEP_RULE,
+    apgd_steps: int = APGD_STEPS,
+    apgd_restarts: int = APGD_RESTARTS,
 ) -> AttackOutput:
-    """The ensemble; ``steps``/``restarts`` are the APGD runs', Square runs once."""
+    """The ensemble; ``steps``/``restarts``/``step_rule`` are the PGD member's, ``apgd_*`` the
+    APGD runs', Square runs once."""
     clean = clean_images(dict(batch))
     budget = resolve_budget(budget, clean, None)
-    common = {"steps": steps, "restarts": restarts, "weights": weights, "seed": seed}
-    members = [
-        apgd(model, batch, budget, objective="total", **common),
-        apgd(model, batch, budget, objective="plan", **common),
-    ]
+    members = []
+    if budget.norm in ("linf", "l2"):
+        common = {"steps": apgd_steps, "restarts": apgd_restarts, "weights": weights, "seed": seed}
+        members += [
+            apgd(model, batch, budget, objective="total", **common),
+            apgd(model, batch, budget, objective="plan", **common),
+        ]
+    members.append(
+        pgd(
+            model,
+            batch,
+            budget,
+            steps=steps,
+            restarts=restarts,
+            objective=objective,
+            weights=weights,
+            seed=seed,
+            step_rule=step_rule,
+        )  # fmt: skip
+    )
     if budget.norm == "linf":
         members.append(
             square(

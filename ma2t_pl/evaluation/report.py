@@ -10,6 +10,10 @@ severity, DWAA weights over training steps (``dwaa/w_<module>`` TensorBoard scal
 training loss curves of runs with and without DWAA, and one sample's cameras and BEV clean vs
 attacked vs defended (:func:`draw_sample`, called by the runner).
 
+Protocol: every table of attacked numbers says, in a line under its title, which attack
+protocol made them (``results["settings"]["description"]``: the step rule, ``K``, restarts and
+APGD's iterations); results without that record say so.
+
 Units: every table names its unit in its title and prints in it. Distances are in m, rates
 (collision, miss, rule violation) in %, scores (mAP, AMOTA, IoU) as fractions 0-1. The results
 JSON (and ``metrics.csv``, and ``ma2t validate``'s logs) keep the metrics' own values: rates as
@@ -132,6 +136,8 @@ def sanity_lines(results: Mapping[str, Any]) -> list[str]:
     if not checks:
         return []
     failed = [c for c in checks if not c["passed"]]
+    # a plain PGD beating the evaluation first: the numbers below overstate robustness
+    failed.sort(key=lambda c: not c["name"].startswith("reference_pgd"))
     lines = [f"> **WARNING: sanity check failed: {c['name']}**: {c['detail']}" for c in failed]
     if failed:
         lines.append("")
@@ -154,20 +160,30 @@ def timing_table(results: Mapping[str, Any]) -> tuple[list[str], list[list[Any]]
     return ["method", *labels], rows
 
 
+def protocol_line(results: Mapping[str, Any]) -> str:
+    """The attack protocol of ``results``, as the line under every table's title."""
+    description = (results.get("settings") or {}).get("description")
+    if not description:
+        return "_Attack protocol: not recorded (results written before protocols were)._"
+    return f"_{description}._"
+
+
 def tables_markdown(results: Mapping[str, Any]) -> str:
     failed = [line for line in sanity_lines(results) if line.startswith("> **WARNING")]
+    protocol = protocol_line(results)
     parts = ["# Robustness evaluation", ""]
     if failed:
         parts += [*failed, ""]
-    parts += ["## Planning L2 avg (m), white box (Table I)", "", markdown(*metric_table(results))]
+    parts += ["## Planning L2 avg (m), white box (Table I)", "", protocol, ""]
+    parts.append(markdown(*metric_table(results)))
     if any(m.get("transfer") for m in results["models"].values()):
-        parts += ["", "## Planning L2 avg (m), black box (Table II)", ""]
+        parts += ["", "## Planning L2 avg (m), black box (Table II)", "", protocol, ""]
         parts.append(markdown(*transfer_table(results)))
     for title, key, scale in TASK_METRICS:
         header, rows = metric_table(results, key, scale)
         if all(v is None for row in rows for v in row[1:]):
             continue
-        parts += ["", f"## {title}", "", markdown(header, rows)]
+        parts += ["", f"## {title}", "", protocol, "", markdown(header, rows)]
     parts += ["", "## Seconds per sample (s)", "", markdown(*timing_table(results))]
     sanity = sanity_lines(results)
     if sanity:
@@ -204,6 +220,7 @@ def write_tables(results: Mapping[str, Any], out: Path) -> list[Path]:
 def merge_results(paths: Sequence[Path]) -> dict[str, Any]:
     """Several results files as one; checkpoint names get the file's folder name on a clash."""
     merged: dict[str, Any] = {"models": {}, "sanity": []}
+    descriptions: list[str] = []
     for path in paths:
         if not path.is_file():
             raise FileNotFoundError(f"results file {path} does not exist")
@@ -214,6 +231,12 @@ def merge_results(paths: Sequence[Path]) -> dict[str, Any]:
             key = name if name not in merged["models"] else f"{path.parent.name}/{name}"
             merged["models"][key] = model
         merged["sanity"] += data.get("sanity") or []
+        description = (data.get("settings") or {}).get("description")
+        descriptions.append(description or f"{path}: protocol not recorded")
+    unique = list(dict.fromkeys(descriptions))
+    if unique:
+        text = unique[0] if len(unique) == 1 else "mixed protocols: " + " | ".join(unique)
+        merged["settings"] = {"description": text}
     return merged
 
 

@@ -15,7 +15,7 @@ DDP cases are refused alike on every rank: ``limit_batches`` (Lightning counts i
 it would judge other samples than a single process) and a rank without val batches (Lightning
 skips the loop there and the other ranks would wait forever in the reduction).
 
-Attacks (:class:`AttackSpec`) come in six kinds:
+Attacks (:class:`AttackSpec`) come in seven kinds:
 
 - ``clean``: the batch as is;
 - ``input``: an input condition of :mod:`~ma2t_pl.evaluation.conditions` (``camera_shuffle``:
@@ -25,7 +25,14 @@ Attacks (:class:`AttackSpec`) come in six kinds:
 - ``adaptive``: :func:`~ma2t_pl.evaluation.adaptive_attack`; its noise at every injection point
   goes in through a :class:`NoiseInjector`;
 - ``corruption``: :class:`~ma2t_pl.evaluation.CorruptImages` at one severity;
-- ``transfer``: a perturbation stored on disk by :mod:`ma2t_pl.evaluation.transfer` (black box).
+- ``transfer``: a perturbation stored on disk by :mod:`ma2t_pl.evaluation.transfer` (black box);
+- ``reference``: :func:`~ma2t_pl.evaluation.sanity.reference_pgd`, a plain PGD with fixed
+  settings, added by ``sanity=True`` to check that no plain attack beats the evaluation.
+
+Protocol (:attr:`AttackSettings.protocol`, recorded in ``results["settings"]`` and printed above
+every table): ``"madry"`` (the default) runs PGD and the adaptive attacks with steps of
+``2.5 eps / K``, ``K = 10``; ``"paper"`` is the MA2T paper's protocol, ``eps / K`` with ``K = 5``.
+APGD (alone and in the ensemble) runs AutoAttack's 100 iterations with one restart in both.
 
 Determinism: an attack's seed for a batch mixes the run seed with the scene and frame index of
 the batch's first sample, so it does not depend on how many batches came before; with a fixed
@@ -35,6 +42,7 @@ and the per-sample planning L2 of the final forward are kept next to the task me
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 import time
@@ -52,6 +60,7 @@ from torchmetrics import Metric
 
 from ma2t_pl.checkpoints import MODEL_CLASS_KEY, load_checkpoint, load_model_weights
 from ma2t_pl.evaluation.adaptive import ADAPTIVE_ATTACKS, adaptive_attack
+from ma2t_pl.evaluation.apgd import APGD_RESTARTS, APGD_STEPS
 from ma2t_pl.evaluation.attacks import ATTACKS
 from ma2t_pl.evaluation.conditions import (
     CONDITIONS,
@@ -66,15 +75,30 @@ from ma2t_pl.evaluation.objectives import (
     plan_l2_per_sample,
     slice_batch,
 )
-from ma2t_pl.evaluation.sanity import batch_checks, transfer_checks
+from ma2t_pl.evaluation.sanity import (
+    REFERENCE_LABEL,
+    batch_checks,
+    reference_check,
+    reference_pgd,
+    transfer_checks,
+)
 from ma2t_pl.evaluation.transfer import PerturbationStore, strongest
-from ma2t_pl.evaluation.white_box import DEFAULT_STEPS
+from ma2t_pl.evaluation.white_box import (
+    DEFAULT_RESTARTS,
+    DEFAULT_STEP_RULE,
+    MADRY_FACTOR,
+    StepRule,
+    check_step_rule,
+    default_steps,
+)
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.metrics import build_metrics
 
-AttackKind = Literal["clean", "input", "image", "adaptive", "corruption", "transfer"]
+AttackKind = Literal["clean", "input", "image", "adaptive", "corruption", "transfer", "reference"]
 FIXED_OBJECTIVE = ("apgd_total", "apgd_plan")  # these attacks choose their own objective
 QUERY_ATTACKS = ("square",)  # their ``steps`` is a query budget
+STEP_RULE_ATTACKS = ("pgd_linf", "pgd_l2", "pgd_l1", "autoattack")  # they take ``step_rule``
+APGD_ATTACKS = ("apgd_total", "apgd_plan")
 
 
 @dataclass(frozen=True)
@@ -90,23 +114,62 @@ class AttackSpec:
 
 @dataclass(frozen=True)
 class AttackSettings:
-    """Shared attack options; ``None`` keeps each attack's own default (the paper's 5 and 5)."""
+    """Shared attack options; ``None`` keeps each attack's own default.
+
+    ``protocol`` is the step rule of PGD and the adaptive attacks (module docstring);
+    ``steps`` their ``K`` (default: the protocol's, 10 or 5; MI-FGSM's default stays 5);
+    ``apgd_steps`` APGD's iterations (default 100). ``restarts``, when given, applies to every
+    attack (default 5, APGD 1).
+    """
 
     steps: int | None = None
     restarts: int | None = None
     square_queries: int | None = None
     objective: ObjectiveName = "total"
     seed: int = 0
+    protocol: StepRule = DEFAULT_STEP_RULE
+    apgd_steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
             raise ValueError(
                 f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}"
             )
-        for key in ("steps", "restarts", "square_queries"):
+        check_step_rule(self.protocol)
+        for key in ("steps", "restarts", "square_queries", "apgd_steps"):
             value = getattr(self, key)
             if value is not None and (not isinstance(value, int) or value < 1):
                 raise ValueError(f"attack {key} must be an integer >= 1, got {value!r}")
+
+    @property
+    def pgd_steps(self) -> int:
+        """``K`` of PGD and the adaptive attacks."""
+        return self.steps if self.steps is not None else default_steps(self.protocol)
+
+    def describe(self) -> dict[str, Any]:
+        """The protocol as ``results["settings"]`` records it, with one line for the tables."""
+        k = self.pgd_steps
+        restarts = self.restarts if self.restarts is not None else DEFAULT_RESTARTS
+        apgd_steps = self.apgd_steps if self.apgd_steps is not None else APGD_STEPS
+        apgd_restarts = self.restarts if self.restarts is not None else APGD_RESTARTS
+        rule = (
+            f"Madry et al.'s PGD steps of {MADRY_FACTOR:g} eps / K"
+            if self.protocol == "madry"
+            else "the MA2T paper's PGD steps of eps / K"
+        )
+        line = (
+            f"Attack protocol: {self.protocol} ({rule}, K = {k}, {restarts} restart(s), also "
+            f"for the adaptive attacks; APGD {apgd_steps} iterations, {apgd_restarts} "
+            f"restart(s); objective {self.objective}; training uses eps / K)"
+        )
+        return {
+            "protocol": self.protocol,
+            "pgd_steps": k,
+            "pgd_restarts": restarts,
+            "apgd_steps": apgd_steps,
+            "apgd_restarts": apgd_restarts,
+            "description": line,
+        }
 
 
 def parse_attacks(
@@ -222,10 +285,15 @@ def perturb(
     if spec.kind == "adaptive":
         options = {"steps": settings.steps, "restarts": settings.restarts}
         kwargs = {k: v for k, v in options.items() if v is not None}
-        out = adaptive_attack(model, batch, spec.name, seed=seed, **kwargs)
+        out = adaptive_attack(
+            model, batch, spec.name, seed=seed, step_rule=settings.protocol, **kwargs
+        )
         injector = NoiseInjector(set(out.noise), noise=out.noise, requires_grad=False)
         return Perturbed(batch, injector, out.damage, out.clean_damage)
-    out = ATTACKS[spec.name](model, batch, **image_attack_kwargs(spec.name, settings, seed))
+    if spec.kind == "reference":
+        out = reference_pgd(model, batch, objective=settings.objective, seed=seed)
+    else:
+        out = ATTACKS[spec.name](model, batch, **image_attack_kwargs(spec.name, settings, seed))
     return Perturbed(
         {**batch, "img": out.adv_img}, None, out.damage, out.clean_damage, out.forwards
     )
@@ -239,12 +307,24 @@ def image_attack_kwargs(name: str, settings: AttackSettings, seed: int) -> dict[
     if name in QUERY_ATTACKS:
         if settings.square_queries is not None:
             kwargs["steps"] = settings.square_queries
+    elif name in APGD_ATTACKS:
+        if settings.apgd_steps is not None:
+            kwargs["steps"] = settings.apgd_steps
+    elif name in STEP_RULE_ATTACKS:
+        kwargs["steps"] = settings.pgd_steps
     elif name != "fgsm" and settings.steps is not None:
         kwargs["steps"] = settings.steps
+    if name in STEP_RULE_ATTACKS:
+        kwargs["step_rule"] = settings.protocol
     if settings.restarts is not None:
         kwargs["restarts"] = settings.restarts
-    if name == "autoattack" and settings.square_queries is not None:
-        kwargs["square_queries"] = settings.square_queries
+    if name == "autoattack":
+        if settings.square_queries is not None:
+            kwargs["square_queries"] = settings.square_queries
+        if settings.apgd_steps is not None:
+            kwargs["apgd_steps"] = settings.apgd_steps
+        if settings.restarts is not None:
+            kwargs["apgd_restarts"] = settings.restarts
     return kwargs
 
 
@@ -364,9 +444,23 @@ class AttackedEvaluation(LightningModule):
         for i, spec in enumerate(self.specs):
             metrics = {k: _number(v) for k, v in self.task_metrics[f"a{i}"].compute().items()}
             stats = self.attack_stats[f"a{i}"].compute()
-            self.results[spec.label] = {"kind": spec.kind, "metrics": metrics, **stats}
+            self.results[spec.label] = {
+                "kind": spec.kind,
+                "objective": attack_objective(spec, self.settings),
+                "metrics": metrics,
+                **stats,
+            }
             self.task_metrics[f"a{i}"].reset()
             self.attack_stats[f"a{i}"].reset()
+
+
+def attack_objective(spec: AttackSpec, settings: AttackSettings) -> str | None:
+    """The objective an attack maximises (its ``damage``); None for inputs it does not attack."""
+    if spec.kind in ("image", "reference"):
+        return {"apgd_total": "total", "apgd_plan": "plan"}.get(spec.name, settings.objective)
+    if spec.kind == "adaptive":
+        return "plan" if ADAPTIVE_ATTACKS[spec.name] == "plan" else "total"
+    return None
 
 
 def _number(value: Any) -> float | None:
@@ -507,11 +601,15 @@ def evaluate(
             "objective": settings.objective,
             "seed": settings.seed,
             "limit_batches": run.limit_batches,
+            **settings.describe(),
         },
         "models": {},
         "sources": {},
         "sanity": None,
     }
+    evaluated = list(specs)
+    if sanity and not any(s.kind == "reference" for s in evaluated):
+        evaluated.append(AttackSpec(REFERENCE_LABEL, "reference", REFERENCE_LABEL))
     models: dict[str, EndToEndModel] = {}
     for name, ckpt in checkpoints.items():
         model = load_model(ckpt, class_path, init_args)
@@ -519,7 +617,7 @@ def evaluate(
         results["models"][name] = {
             "checkpoint": str(ckpt),
             "model_class": _class_path(model),
-            "attacks": evaluate_model(model, datamodule, specs, settings, run),
+            "attacks": evaluate_model(model, datamodule, evaluated, settings, run),
             "transfer": {},
         }
     if transfer_from:
@@ -614,11 +712,13 @@ def _sanity(
         checks += batch_checks(
             model,
             first_batch(datamodule, model),
-            steps=settings.steps or DEFAULT_STEPS,
+            pgd=functools.partial(ATTACKS["pgd_linf"], step_rule=settings.protocol),
+            steps=settings.pgd_steps,
             restarts=settings.restarts or 1,
             objective=settings.objective,
             seed=settings.seed,
         )
+    checks += reference_check(results["models"])
     checks += transfer_checks(results["models"])
     return checks
 

@@ -13,7 +13,14 @@ not applied); a failed check is a warning in the report, never hidden:
 - ``unbounded``: PGD with an l-inf budget of 1 (any image) on the planning loss raises the
   planning L2 to at least :data:`UNBOUNDED_FACTOR` times the clean one;
 - ``transfer``: per target and source, the strongest transferred attack does no more planning
-  damage than the strongest white-box image attack on that target.
+  damage than the strongest white-box image attack on that target;
+- ``reference_pgd``: :func:`reference_pgd`, a plain PGD-linf loop with fixed settings (8/255,
+  10 steps of 2/255 from a random start, the last iterate), run by the evaluation over the same
+  samples as every attack, does not beat the evaluation's strongest l-inf image attack, per
+  checkpoint, on the damage of the objective and on the planning L2 of every sample set the
+  tables report (all evaluated samples, and each ability group of the scenario data). A
+  failure here means the evaluation's numbers overstate robustness: ``ma2t evaluate`` writes its
+  results, then exits with status 1.
 
 The batch checks run on one batch; "damage" is the mean over its samples of the attack objective.
 Comparisons allow a relative slack of :data:`TOLERANCE` for float noise.
@@ -36,6 +43,15 @@ from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.randomness import seeded
 
 Attack = Callable[..., AttackOutput]
+REFERENCE_LABEL = "reference_pgd"
+REFERENCE_EPS = 8 / 255
+REFERENCE_STEP = 2 / 255
+REFERENCE_STEPS = 10
+LINF_IMAGE_ATTACKS = (
+    "fgsm", "mifgsm", "pgd_linf", "apgd_total", "apgd_plan", "square", "autoattack",
+)  # fmt: skip
+"""The image attacks of the default (l-inf 8/255) threat model, the reference's."""
+PLAN_METRIC = "plan_l2_at_avg"
 TOLERANCE = 1e-4
 UNBOUNDED_FACTOR = 2.0
 BUDGET_FRACTIONS = (0.25, 0.5, 1.0)
@@ -287,3 +303,114 @@ def transfer_checks(
                 )
             )
     return checks
+
+
+def reference_pgd(
+    model: EndToEndModel,
+    batch: Mapping[str, Any],
+    *,
+    objective: ObjectiveName = "total",
+    seed: int = 0,
+) -> AttackOutput:
+    """A plain PGD-linf written from scratch, with fixed settings, to check the evaluation by.
+
+    Uniform random start in the 8/255 ball, 10 steps of ``2/255 * sign(grad)`` of the per-sample
+    objective, clamped to the ball and to [0, 1] pixels after each; the last iterate is the
+    answer (no best-iterate tracking, no restarts, no clean candidate). It shares only the
+    objective's definition (:func:`damage_evaluator`) with the evaluation's attacks.
+    """
+    img = batch["img"]
+    with attack_mode(model):
+        evaluate = damage_evaluator(model, batch, objective)
+        with torch.no_grad():
+            clean = evaluate(None, False)
+        with seeded(seed, img.device):
+            delta = (torch.rand_like(img) * 2 - 1) * REFERENCE_EPS
+        delta = ((img + delta).clamp(0, 1) - img).detach()
+        for _ in range(REFERENCE_STEPS):
+            delta.requires_grad_(True)
+            value = evaluate({IMAGE_POINT: delta}, True).value
+            (grad,) = torch.autograd.grad(value.sum(), delta)
+            with torch.no_grad():
+                delta = (delta + REFERENCE_STEP * grad.sign()).clamp(-REFERENCE_EPS, REFERENCE_EPS)
+                delta = ((img + delta).clamp(0, 1) - img).detach()
+        with torch.no_grad():
+            final = evaluate({IMAGE_POINT: delta}, False)
+    return AttackOutput(
+        adv_img=img + delta,
+        damage=final.value.detach(),
+        clean_damage=clean.value.detach(),
+        plan_l2=final.plan_l2.detach(),
+        objective=objective,
+        forwards=(REFERENCE_STEPS + 2) * img.shape[0],
+    )
+
+
+def reference_check(models: Mapping[str, Mapping[str, Any]]) -> list[SanityCheck]:
+    """Per checkpoint: the reference PGD beats no l-inf image attack's best (module docstring).
+
+    Damage is compared with the attacks that maximise the same objective (all but the APGD
+    columns with a fixed other objective); planning L2 (``plan_l2_at_avg`` and its per-ability
+    ``plan_l2_at_avg/<group>``) with every l-inf image attack.
+    """
+    checks = []
+    for name, result in models.items():
+        attacks = result.get("attacks", {})
+        reference = attacks.get(REFERENCE_LABEL)
+        if reference is None:
+            continue
+        rivals = {k: v for k, v in attacks.items() if k in LINF_IMAGE_ATTACKS}
+        check_name = f"reference_pgd:{name}"
+        if not rivals:
+            checks.append(
+                SanityCheck(
+                    check_name, False, "no l-inf image attack to compare the reference with"
+                )
+            )
+            continue
+        beaten: list[str] = []
+        values: dict[str, Any] = {}
+        objective = reference.get("objective")
+        same = {
+            k: v["damage"]
+            for k, v in rivals.items()
+            if v.get("damage") is not None and _objective_of(k, v) == objective
+        }
+        if same and reference.get("damage") is not None:
+            best = max(same, key=same.get)
+            values["damage"] = {"reference": reference["damage"], best: same[best]}
+            if not _at_least(same[best], reference["damage"]):
+                beaten.append(
+                    f"damage {reference['damage']:.4g} > {same[best]:.4g} ({best}) on all samples"
+                )
+        keys = sorted(k for k in reference["metrics"] if k.split("/")[0] == PLAN_METRIC)
+        for key in keys:
+            ref = reference["metrics"][key]
+            scores = {k: v["metrics"].get(key) for k, v in rivals.items()}
+            scores = {k: v for k, v in scores.items() if v is not None}
+            if ref is None or not scores:
+                continue
+            best = max(scores, key=scores.get)
+            values[key] = {"reference": ref, best: scores[best]}
+            if not _at_least(scores[best], ref):
+                where = "all samples" if key == PLAN_METRIC else key.split("/", 1)[1]
+                beaten.append(f"planning L2 {ref:.3f} > {scores[best]:.3f} m ({best}) on {where}")
+        if beaten:
+            detail = (
+                "a plain PGD (10 steps of 2/255) beats the evaluation's strongest attack: "
+                + "; ".join(beaten)
+            )
+        else:
+            detail = (
+                "the evaluation's strongest l-inf attack does at least the reference PGD's damage"
+            )
+        checks.append(SanityCheck(check_name, not beaten, detail, values))
+    return checks
+
+
+def _objective_of(label: str, result: Mapping[str, Any]) -> str | None:
+    if label == "apgd_total":
+        return "total"
+    if label == "apgd_plan":
+        return "plan"
+    return result.get("objective")

@@ -2,9 +2,19 @@
 
 Every attack perturbs the ``img`` injection point through the model's :class:`NoiseInjector`, so
 it works on any :class:`EndToEndModel`; pixels stay in [0, 1] and the perturbation in the budget
-(the norms and the exact l1 projection are those of :mod:`ma2t_pl.adversary.norms`). Paper
-settings by default: 5 steps of ``eps / 5`` and 5 restarts, keeping per sample the perturbation
-with the highest objective among all iterates of all restarts (and the clean image).
+(the norms and the exact l1 projection are those of :mod:`ma2t_pl.adversary.norms`). Every
+attack keeps per sample the perturbation with the highest objective among all iterates of all
+restarts (and the clean image); 5 restarts by default.
+
+Step rules of PGD (:data:`STEP_RULES`), ``K`` steps in a ball of radius ``eps``:
+
+- ``"madry"`` (the default): steps of ``2.5 eps / K``, ``K = 10`` (:data:`MADRY_STEPS`), as
+  Madry et al. (2018) evaluate; the iterate can cross the ball and come back.
+- ``"paper"``: the MA2T paper's evaluation protocol, ``K = 5`` steps of ``eps / K``
+  (:data:`PAPER_STEPS`). Summed, its steps span the ball's radius exactly once, so an ascent that
+  turns even once cannot reach the boundary: a plain PGD with more or larger steps beats it.
+
+Training keeps the paper's ``eps / K`` (:func:`ma2t_pl.adversary.config.default_step_size`).
 
 Starts: PGD starts every restart at a random point of the ball (the norms' ``random_init``:
 uniform cube for l-inf, uniform direction times uniform radius for l2 and l1). FGSM and MI-FGSM
@@ -17,7 +27,7 @@ apply to it. MI-FGSM: ``g <- mu g + grad / ||grad||_1`` per sample (``mu = 1``),
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import Tensor
@@ -35,9 +45,33 @@ from ma2t_pl.evaluation.threat import (
 )
 from ma2t_pl.randomness import seeded
 
-DEFAULT_STEPS = 5
+StepRule = Literal["madry", "paper"]
+STEP_RULES: tuple[str, ...] = ("madry", "paper")
+DEFAULT_STEP_RULE: StepRule = "madry"
+MADRY_FACTOR = 2.5
+MADRY_STEPS = 10
+PAPER_STEPS = 5
+DEFAULT_STEPS = PAPER_STEPS
+"""The paper's step count (MI-FGSM's default, the sanity checks' and the paper protocol's)."""
 DEFAULT_RESTARTS = 5
 MIFGSM_MU = 1.0
+
+
+def check_step_rule(rule: str) -> None:
+    if rule not in STEP_RULES:
+        raise ValueError(f"step rule must be one of {', '.join(STEP_RULES)}, got {rule!r}")
+
+
+def default_steps(rule: StepRule = DEFAULT_STEP_RULE) -> int:
+    """The step count ``K`` of a step rule's protocol: 10 (Madry et al.) or 5 (the paper)."""
+    check_step_rule(rule)
+    return MADRY_STEPS if rule == "madry" else PAPER_STEPS
+
+
+def step_size(eps: float, steps: int, rule: StepRule = DEFAULT_STEP_RULE) -> float:
+    """The PGD step of ``rule``: ``2.5 eps / K`` (Madry et al.) or ``eps / K`` (the paper)."""
+    check_step_rule(rule)
+    return (MADRY_FACTOR if rule == "madry" else 1.0) * eps / steps
 
 
 def resolve_budget(budget: ImageBudget | None, img: Tensor, norm: str | None) -> ImageBudget:
@@ -184,21 +218,25 @@ def pgd(
     batch: Mapping[str, Any],
     budget: ImageBudget | None = None,
     *,
-    steps: int = DEFAULT_STEPS,
+    steps: int | None = None,
     restarts: int = DEFAULT_RESTARTS,
     objective: ObjectiveName = "total",
     weights: Mapping[str, float] | None = None,
     seed: int = 0,
+    step_rule: StepRule = DEFAULT_STEP_RULE,
 ) -> AttackOutput:
-    """PGD (Madry et al. 2018) in the budget's norm, step ``eps / steps``.
+    """PGD (Madry et al. 2018) in the budget's norm, ``steps`` (default: the rule's ``K``) of
+    :func:`step_size`.
 
     The first restart starts at the clean image, the others at random points: with the paper's
     step ``eps / steps`` a random start cannot reach the corners of the ball that FGSM's one
     full step reaches, so without a clean start PGD could do less damage than FGSM.
     """
+    steps = default_steps(step_rule) if steps is None else steps
+    check_counts(steps, restarts)
     img = clean_images(dict(batch))
     budget = resolve_budget(budget, img, None)
-    norm = budget.make_norm(budget.eps / steps)
+    norm = budget.make_norm(step_size(budget.eps, steps, step_rule))
     return _run(
         model,
         batch,
@@ -218,11 +256,12 @@ def _pgd_in(norm_name: str, doc: str) -> Any:
         batch: Mapping[str, Any],
         budget: ImageBudget | None = None,
         *,
-        steps: int = DEFAULT_STEPS,
+        steps: int | None = None,
         restarts: int = DEFAULT_RESTARTS,
         objective: ObjectiveName = "total",
         weights: Mapping[str, float] | None = None,
         seed: int = 0,
+        step_rule: StepRule = DEFAULT_STEP_RULE,
     ) -> AttackOutput:
         budget = resolve_budget(budget, clean_images(dict(batch)), norm_name)
         return pgd(
@@ -234,6 +273,7 @@ def _pgd_in(norm_name: str, doc: str) -> Any:
             objective=objective,
             weights=weights,
             seed=seed,
+            step_rule=step_rule,
         )
 
     attack.__name__ = f"pgd_{norm_name}"

@@ -319,7 +319,11 @@ class TransferJob:
         )
         start = time.perf_counter()
         results: dict[str, Any] = {
-            "settings": {"attacks": [s.label for s in specs], "seed": self.seed},
+            "settings": {
+                "attacks": [s.label for s in specs],
+                "seed": self.seed,
+                **settings.describe(),
+            },
             "models": {},
             "sources": {},
             "sanity": None,
@@ -362,6 +366,7 @@ def attack_settings(preset: Preset, seed: int) -> Any:
         square_queries=preset.square_queries,
         objective="total",
         seed=seed,
+        apgd_steps=preset.attack_steps,  # a preset that shortens attacks shortens APGD too
     )
 
 

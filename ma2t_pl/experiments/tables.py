@@ -191,10 +191,27 @@ def columns_of(spec: TableSpec) -> list[str]:
     return [*spec.columns[:-1], *spec.averages, spec.columns[-1]]
 
 
-def render(spec: TableSpec, values: Mapping[str, Mapping[str, Any]]) -> str:
+def protocol_of(cache: ResultsCache, spec: TableSpec) -> str:
+    """The attack protocol line of the eval jobs behind a table (``results["settings"]``)."""
+    jobs = sorted({src[0] for sources in spec.cells.values() for src in sources})
+    found = []
+    for job in jobs:
+        results = cache.get(job)
+        if results is not None:
+            found.append((results.get("settings") or {}).get("description") or "not recorded")
+    unique = list(dict.fromkeys(found))
+    if not unique:
+        return ""
+    text = unique[0] if len(unique) == 1 else "mixed: " + " | ".join(unique)
+    return f"_{text}._" if text.startswith("Attack protocol") else f"_Attack protocol: {text}._"
+
+
+def render(spec: TableSpec, values: Mapping[str, Mapping[str, Any]], protocol: str = "") -> str:
     percent = spec.metric.startswith("plan_col")
     columns = columns_of(spec)
     lines = [f"### {spec.title}", ""]
+    if protocol:
+        lines += [protocol, ""]
     if spec.note:
         lines += [spec.note, ""]
     lines.append("| | " + " | ".join(columns) + " |")
@@ -215,7 +232,7 @@ def experiment_report(
     for spec in exp.tables:
         values = table_values(cache, spec)
         table: dict[str, Any] = {"title": spec.title, "metric": spec.metric, "values": values}
-        markdown.append(render(spec, values))
+        markdown.append(render(spec, values, protocol_of(cache, spec)))
         if (spec.reference_row or spec.reference_column) and not spec.transfer:
             table["paired_differences"] = diffs = paired_differences(cache, spec)
             markdown.append(render_differences(spec, diffs))

@@ -12,10 +12,18 @@ def test_adaptive_configs_match_the_paper(analytic_model):
     budget = ImageBudget("linf", 8 / 255)
     objectives = {"module_wise": "total", "sub_loss": "sub_loss", "plan_targeted": "plan"}
     for kind, objective in objectives.items():
-        config = adaptive_config(analytic_model, kind, budget)
-        assert config.objective == objective and config.steps == 5
-        assert config.points["img"].eps == pytest.approx(8 / 255)
-        assert config.points["feat"].norm == "linf" and config.points["feat"].eps == 0.2
+        paper = adaptive_config(analytic_model, kind, budget, step_rule="paper")
+        assert paper.objective == objective and paper.steps == 5
+        assert paper.points["img"].eps == pytest.approx(8 / 255)
+        assert paper.points["feat"].norm == "linf" and paper.points["feat"].eps == 0.2
+        # the paper's protocol: steps of eps / K at every point
+        assert paper.points["img"].step_size == pytest.approx(8 / 255 / 5)
+        assert paper.points["feat"].step_size == pytest.approx(0.2 / 5)
+        # the default: Madry et al.'s 2.5 eps / K, K = 10
+        madry = adaptive_config(analytic_model, kind, budget)
+        assert madry.steps == 10 and madry.objective == objective
+        assert madry.points["img"].step_size == pytest.approx(2.5 * 8 / 255 / 10)
+        assert madry.points["feat"].step_size == pytest.approx(2.5 * 0.2 / 10)
     with pytest.raises(ValueError, match="adaptive attack must be one of"):
         adaptive_config(analytic_model, "targeted", budget)
 

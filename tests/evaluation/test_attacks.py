@@ -79,3 +79,35 @@ def test_attack_with_the_wrong_norm_is_refused(analytic_model, analytic_batch):
         get_attack("apgd_total")(analytic_model, analytic_batch, ImageBudget("l1", 1.0))
     with pytest.raises(KeyError, match="unknown attack 'cw'"):
         get_attack("cw")
+
+
+@pytest.mark.parametrize("norm", ["linf", "l2"])
+def test_ensemble_is_the_per_sample_worst_of_its_members_and_of_pgd(
+    norm, analytic_model, analytic_batch
+):
+    from ma2t_pl.evaluation.apgd import apgd
+    from ma2t_pl.evaluation.square import square
+    from ma2t_pl.evaluation.white_box import pgd
+
+    budget = ImageBudget(norm, {"linf": 0.03, "l2": 0.5}[norm])
+    common = {"seed": 2, "weights": None}
+    out = get_attack("autoattack")(
+        analytic_model, analytic_batch, budget, steps=3, restarts=2, apgd_steps=4,
+        apgd_restarts=1, square_queries=30, **common,
+    )  # fmt: skip
+    members = [
+        apgd(analytic_model, analytic_batch, budget, steps=4, restarts=1, objective=o, **common)
+        for o in ("total", "plan")
+    ]
+    members.append(
+        pgd(
+            analytic_model, analytic_batch, budget, steps=3, restarts=2, objective="total", **common
+        )
+    )
+    if norm == "linf":
+        members.append(square(analytic_model, analytic_batch, budget, steps=30, **common))
+    evaluate = damage_evaluator(analytic_model, analytic_batch, "total")
+    clean = analytic_batch["img"]
+    scores = torch.stack([evaluate({IMAGE_POINT: m.adv_img - clean}, False).value for m in members])
+    torch.testing.assert_close(out.damage, scores.max(0).values)  # per sample, not per batch
+    assert (out.damage >= members[2].damage).all()  # never below PGD's, sample by sample

@@ -214,3 +214,56 @@ def test_bad_options_are_named(options, message, tmp_path: Path, capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--ckpt=a.ckpt", f"--out={tmp_path}", *options])
     assert message in capsys.readouterr().err
+
+
+def test_a_failed_reference_check_writes_the_results_then_exits_1(
+    small_dataroot: Path, tmp_path: Path, capsys, monkeypatch
+):
+    import ma2t_pl.evaluation.cli as evaluation_cli
+
+    failed = {"name": "reference_pgd:m", "passed": False, "detail": "a plain PGD beats it"}
+    canned = {
+        "settings": {"description": "Attack protocol: paper (...)"},
+        "models": {"m": {"attacks": {"clean": {"kind": "clean", "metrics": {}, "seconds": 1.0,
+                                               "samples": 1}}}},
+        "sanity": [{"name": "steps", "passed": False, "detail": "x"}, failed],
+    }  # fmt: skip
+    monkeypatch.setattr(evaluation_cli, "evaluate", lambda *args, **kwargs: canned)
+    with pytest.raises(SystemExit) as done:
+        main(["evaluate", "--ckpt=x.ckpt", "--model=uniad_mini", "--sanity",
+              *data_options(small_dataroot, tmp_path), f"--out={tmp_path}"])  # fmt: skip
+    assert done.value.code == 1
+    assert "SANITY CHECK FAILED: a plain PGD beats it" in capsys.readouterr().err
+    assert json.loads((tmp_path / "results.json").read_text()) == canned
+    lines = (tmp_path / "table.md").read_text().splitlines()
+    assert lines[2] == "> **WARNING: sanity check failed: reference_pgd:m**: a plain PGD beats it"
+    assert "_Attack protocol: paper (...)._" in lines
+
+
+@pytest.mark.slow
+def test_sanity_fails_loudly_when_a_plain_pgd_beats_the_evaluation(
+    checkpoint: Path, small_dataroot: Path, tmp_path: Path, capsys
+):
+    """Square with 2 queries is an evaluation a 10-step PGD beats: results are written, then
+    exit 1 (on this nearly untrained model FGSM alone does more than the reference)."""
+    with pytest.raises(SystemExit) as done:
+        main(
+            [
+                "evaluate", f"--ckpt={checkpoint}", f"--config={CONFIGS / 'vanilla_uniad_mini.yaml'}",
+                *data_options(small_dataroot, tmp_path), "--attacks=clean,square", "--square-queries=2",
+                "--restarts=1", "--limit-batches=1", "--sanity", "--no-progress", f"--out={tmp_path}",
+            ]
+        )  # fmt: skip
+    assert done.value.code == 1
+    assert "SANITY CHECK FAILED: a plain PGD (10 steps of 2/255) beats" in capsys.readouterr().err
+    results = json.loads((tmp_path / "results.json").read_text())
+    attacks = results["models"]["vanilla_uniad_mini"]["attacks"]
+    assert list(attacks) == ["clean", "square", "reference_pgd"]
+    assert attacks["reference_pgd"]["kind"] == "reference"
+    (check,) = [c for c in results["sanity"] if c["name"].startswith("reference_pgd")]
+    assert not check["passed"] and "(square)" in check["detail"]
+    lines = (tmp_path / "table.md").read_text().splitlines()
+    assert lines[2].startswith("> **WARNING: sanity check failed: reference_pgd:")
+    assert results["settings"]["protocol"] == "madry" and results["settings"]["pgd_steps"] == 10
+    protocol = "_Attack protocol: madry (Madry et al.'s PGD steps of 2.5 eps / K, K = 10"
+    assert any(line.startswith(protocol) for line in lines)

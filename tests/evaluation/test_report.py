@@ -129,8 +129,9 @@ def test_rates_print_in_percent_and_every_title_names_its_unit():
     data["models"]["vanilla"]["attacks"]["clean"]["metrics"]["plan_rule_violation/red_light"] = 0.5
     lines = tables_markdown(data).splitlines()
     collision = lines.index("## Collision rate avg (%)")
-    assert lines[collision + 4].startswith("| vanilla | 4.17 |")  # 0.0417 -> 4.17 %
+    assert lines[collision + 2].startswith("_Attack protocol: ")  # every table says it
+    assert lines[collision + 6].startswith("| vanilla | 4.17 |")  # 0.0417 -> 4.17 %
     red = lines.index("## Red-light violation rate (%)")
-    assert lines[red + 4].startswith("| vanilla | 50.00 |")
+    assert lines[red + 6].startswith("| vanilla | 50.00 |")
     titles = [line for line in lines if line.startswith("## ") and "Sanity" not in line]
     assert all(t.split(" (", 1)[-1].split(")")[0] in UNITS for t in titles), titles

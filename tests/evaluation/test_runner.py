@@ -90,11 +90,32 @@ def test_bad_attack_lists_are_named(args, message):
 def test_attack_options_go_only_where_they_apply():
     s = AttackSettings(steps=2, restarts=3, square_queries=7, objective="plan", seed=1)
     assert image_attack_kwargs("fgsm", s, 9) == {"seed": 9, "objective": "plan", "restarts": 3}
-    assert image_attack_kwargs("apgd_total", s, 9) == {"seed": 9, "steps": 2, "restarts": 3}
+    # APGD keeps its own iteration count unless --apgd-steps gives one
+    assert image_attack_kwargs("apgd_total", s, 9) == {"seed": 9, "restarts": 3}
+    with_apgd = AttackSettings(apgd_steps=20)
+    assert image_attack_kwargs("apgd_plan", with_apgd, 9) == {"seed": 9, "steps": 20}
     assert image_attack_kwargs("square", s, 9)["steps"] == 7
     assert image_attack_kwargs("autoattack", s, 9)["square_queries"] == 7
+    assert image_attack_kwargs("mifgsm", s, 9)["steps"] == 2 and "step_rule" not in (
+        image_attack_kwargs("mifgsm", s, 9)
+    )
     with pytest.raises(ValueError, match="steps must be an integer >= 1"):
         AttackSettings(steps=0)
+
+
+def test_the_protocol_sets_pgds_step_rule_and_k_and_says_so():
+    madry, paper = AttackSettings(), AttackSettings(protocol="paper")
+    for name in ("pgd_linf", "pgd_l2", "pgd_l1", "autoattack"):
+        assert image_attack_kwargs(name, madry, 0)["step_rule"] == "madry"
+        assert image_attack_kwargs(name, madry, 0)["steps"] == 10
+        assert image_attack_kwargs(name, paper, 0)["step_rule"] == "paper"
+        assert image_attack_kwargs(name, paper, 0)["steps"] == 5
+    assert image_attack_kwargs("pgd_linf", AttackSettings(steps=7), 0)["steps"] == 7
+    assert "Madry et al.'s PGD steps of 2.5 eps / K, K = 10" in madry.describe()["description"]
+    assert "the MA2T paper's PGD steps of eps / K, K = 5" in paper.describe()["description"]
+    assert madry.describe()["apgd_steps"] == 100
+    with pytest.raises(ValueError, match="step rule must be one of madry, paper"):
+        AttackSettings(protocol="fast")
 
 
 def test_batch_seed_follows_the_first_sample_not_the_batch_position():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import torch
+
 from ma2t_pl.evaluation.attacks import ATTACKS
 from ma2t_pl.evaluation.sanity import (
     UNBOUNDED_FACTOR,
@@ -82,3 +84,49 @@ def test_transfer_stronger_than_white_box_is_flagged():
     assert weaker.passed and weaker.name == "transfer:vanilla->ma2t"
     (stronger,) = transfer_checks(models(2.5))  # clean 9.0 is no white-box attack
     assert not stronger.passed and "more than" in stronger.detail
+
+
+def test_reference_pgd_is_a_plain_bounded_loop(analytic_model, analytic_batch):
+    from ma2t_pl.evaluation.objectives import damage_evaluator
+    from ma2t_pl.evaluation.sanity import REFERENCE_EPS, reference_pgd
+    from ma2t_pl.evaluation.threat import IMAGE_POINT
+
+    out = reference_pgd(analytic_model, analytic_batch, objective="plan", seed=4)
+    delta = out.adv_img - analytic_batch["img"]
+    assert delta.abs().max() <= REFERENCE_EPS + 1e-6
+    assert out.adv_img.min() >= 0 and out.adv_img.max() <= 1
+    again = damage_evaluator(analytic_model, analytic_batch, "plan")({IMAGE_POINT: delta}, False)
+    torch.testing.assert_close(again.value, out.damage)  # the last iterate's own damage
+    assert out.damage.mean() > out.clean_damage.mean()
+    same = reference_pgd(analytic_model, analytic_batch, objective="plan", seed=4)
+    assert torch.equal(same.adv_img, out.adv_img)
+
+
+def _attacked(damage, plan, objective="total", **groups):
+    metrics = {"plan_l2_at_avg": plan, **{f"plan_l2_at_avg/{g}": v for g, v in groups.items()}}
+    return {"kind": "image", "objective": objective, "damage": damage, "metrics": metrics}
+
+
+def test_reference_check_fails_where_the_plain_pgd_beats_every_attack():
+    from ma2t_pl.evaluation.sanity import reference_check
+
+    strong = {
+        "clean": {"kind": "clean", "objective": None, "damage": None, "metrics": {}},
+        "fgsm": _attacked(2.0, 1.5, free=1.0),
+        "autoattack": _attacked(3.0, 2.0, free=1.8),
+        "apgd_plan": _attacked(9.0, 1.0, objective="plan"),  # other objective: not a damage rival
+        "reference_pgd": _attacked(2.5, 1.9, free=1.7),
+    }
+    (passed,) = reference_check({"m": {"attacks": strong}})
+    assert passed.passed and passed.name == "reference_pgd:m"
+
+    weak = {k: v for k, v in strong.items() if k != "autoattack"}
+    (failed,) = reference_check({"m": {"attacks": weak}})
+    assert not failed.passed
+    assert "damage 2.5 > 2 (fgsm) on all samples" in failed.detail
+    assert "planning L2 1.900 > 1.500 m (fgsm) on all samples" in failed.detail
+    assert "planning L2 1.700 > 1.000 m (fgsm) on free" in failed.detail
+
+    one_group = dict(strong, reference_pgd=_attacked(2.5, 1.9, free=1.9))  # beaten on 'free' only
+    (group,) = reference_check({"m": {"attacks": one_group}})
+    assert not group.passed and "on free" in group.detail and "all samples" not in group.detail

@@ -130,3 +130,34 @@ def test_square_schedule_halves_p_at_the_papers_query_counts():
     assert square_fraction(0.8, 51, 10000) == 0.2
     assert square_fraction(0.8, 9999, 10000) == pytest.approx(0.8 / 512)
     assert square_fraction(0.8, 50, 100) == pytest.approx(0.8 / 2**7)  # 5000 of 10000
+
+
+def test_step_rules_madry_and_the_papers():
+    from ma2t_pl.evaluation.white_box import default_steps, step_size
+
+    assert default_steps("madry") == 10 and default_steps("paper") == 5
+    assert step_size(8 / 255, 10, "madry") == pytest.approx(2 / 255)  # Madry: 2.5 eps / K
+    assert step_size(8 / 255, 5, "paper") == pytest.approx(8 / 255 / 5)  # the paper: eps / K
+    with pytest.raises(ValueError, match="step rule must be one of madry, paper"):
+        step_size(1.0, 5, "eps")
+
+
+@pytest.mark.parametrize(("rule", "factor"), [("madry", 2.5), ("paper", 1.0)])
+def test_pgd_steps_follow_its_rule(rule, factor, analytic_model, analytic_batch):
+    from ma2t_pl.evaluation.objectives import damage_evaluator
+    from ma2t_pl.evaluation.white_box import pgd
+
+    eps, steps = 0.04, 4
+    out = pgd(analytic_model, analytic_batch, ImageBudget("linf", eps), steps=steps, restarts=1,
+              step_rule=rule, seed=0)  # fmt: skip
+    evaluate = damage_evaluator(analytic_model, analytic_batch, "total")
+    worst, _ = ascend(evaluate, analytic_batch["img"], Linf(eps, factor * eps / steps), steps, 1,
+                      0, evaluate(None, False), first_from_clean=True)  # fmt: skip
+    torch.testing.assert_close(out.adv_img - analytic_batch["img"], worst.noise["img"])
+
+
+def test_training_keeps_the_papers_step_rule():
+    from ma2t_pl.adversary.config import AdversaryConfig, PointBudget
+
+    config = AdversaryConfig(points={"img": PointBudget("linf", 0.05)}, steps=5)
+    assert config.norms()["img"].step_size == pytest.approx(0.05 / 5)
