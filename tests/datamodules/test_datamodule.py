@@ -99,13 +99,20 @@ def test_scene_block_sampler_covers_each_sample_once_in_order(dm, world):
     assert sum(len(indices) > 0 for indices in per_rank) == min(world, len(lengths))
 
 
-def test_lightning_ddp_leaves_the_eval_sampler_alone(dm):
+def test_lightning_ddp_leaves_the_eval_sampler_alone(dm, dataroot):
     trainer = Trainer(accelerator="cpu", devices=2, strategy="ddp", logger=False)  # not launched
-    dm.trainer = trainer
+    two = NuScenesDataModule(
+        str(dataroot), "v1.0-mini", image_size=(W, H), batch_size=B, num_workers=0,
+        cache_dir=str(dm.cache_root), val_scenes=2,
+    )  # fmt: skip
+    two.setup("fit")  # the cache dm built
+    two.trainer = dm.trainer = trainer
     try:
-        loader = dm.val_dataloader()
+        loader = two.val_dataloader()
         assert isinstance(loader.sampler, SceneBlockSampler)
         assert not trainer._data_connector._requires_distributed_sampler(loader)
         assert (loader.sampler.num_replicas, loader.sampler.rank) == (2, 0)
+        with pytest.raises(ValueError, match=r"leave rank\(s\) \[0\] without a val batch"):
+            dm.val_dataloader()  # one val scene for two ranks
     finally:
-        dm.trainer = None
+        two.trainer = dm.trainer = None
