@@ -1,0 +1,82 @@
+"""Pick the closed loop's default routes from the world's scenes and print them as Python.
+
+The rule, so that the set is reproducible and blind to how any policy drives: scene ``index =
+0, 1, 2, ...`` of world seed ``--seed`` (1000; the training data is seed 0) with duration
+``DURATIONS[index % 5]`` (20, 25, 30, 35 or 40 s) becomes a route
+(:func:`ma2t_pl.closed_loop.simulator.build_route`) unless the world's expert drives less than
+``MIN_ROUTE_M`` in it or it needs an ability the world cannot test (an obstacle the expert can
+only wait behind, ``overtaking``); routes are taken in index order until there are ``--routes``
+(40) of them with at least ``--per-ability`` (8) for every ability the world has
+(``emergency_brake``, ``traffic_signs``); once the count is reached, only routes with a missing
+ability are added. No policy is run: the expert's closed-loop score does not pick routes.
+
+``python scripts/closed_loop_routes.py`` prints the ``DEFAULT_ROUTES`` entries of
+``ma2t_pl/closed_loop/routes.py`` and a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+
+from ma2t_pl.closed_loop.routes import ROUTE_SEED, RouteSpec, route_id
+from ma2t_pl.closed_loop.simulator import build_route
+
+DURATIONS = (20.0, 25.0, 30.0, 35.0, 40.0)
+WORLD_ABILITIES = ("emergency_brake", "traffic_signs")
+SHORT = {"emergency_brake": "EB", "traffic_signs": "TS"}
+
+
+def candidates(seed: int):
+    index = 0
+    while True:
+        duration = DURATIONS[index % len(DURATIONS)]
+        spec = RouteSpec(route_id(seed, index), seed, index, duration, ())
+        try:
+            route = build_route(spec)
+        except ValueError as err:
+            yield index, duration, None, str(err)
+        else:
+            yield index, duration, route, ""
+        index += 1
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=ROUTE_SEED)
+    parser.add_argument("--routes", type=int, default=40)
+    parser.add_argument("--per-ability", type=int, default=8)
+    parser.add_argument("--max-index", type=int, default=400)
+    ns = parser.parse_args()
+    chosen, counts = [], Counter()
+    for index, duration, route, why in candidates(ns.seed):
+        if index >= ns.max_index:
+            raise SystemExit(f"not enough routes below index {ns.max_index}: {counts}")
+        missing = [a for a in WORLD_ABILITIES if counts[a] < ns.per_ability]
+        if len(chosen) >= ns.routes and not missing:
+            break
+        if route is None:
+            print(f"# skip {index}: {why}")
+            continue
+        if "overtaking" in route.abilities:
+            print(f"# skip {index}: needs overtaking ({route.expert_tags})")
+            continue
+        if len(chosen) >= ns.routes and not set(missing) & set(route.abilities):
+            continue
+        chosen.append((index, duration, route))
+        counts.update(route.abilities)
+    print("DEFAULT_ROUTES: tuple[RouteSpec, ...] = (")
+    for index, duration, route in chosen:
+        args = ", ".join([str(index), f"{duration:g}", *(SHORT[a] for a in route.abilities)])
+        print(
+            f"    _route({args}),  # {route.length_m:.0f} m; "
+            f"{', '.join(route.setup.scenarios) or 'no scenario'}; "
+            f"expert bound by {', '.join(route.expert_tags) or 'nothing'}"
+        )
+    print(")")
+    total = sum(d for _, d, _ in chosen)
+    print(f"# {len(chosen)} routes, {total:g} s of expert driving, abilities {dict(counts)}")
+
+
+if __name__ == "__main__":
+    main()
