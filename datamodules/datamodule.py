@@ -23,7 +23,9 @@ different numbers of batches: reduce metrics at epoch end (torchmetrics), not wi
 
 from __future__ import annotations
 
+import functools
 import os
+import random
 import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -245,6 +247,18 @@ class SceneBlockSampler(DistributedSampler):
 
     def __len__(self) -> int:
         return self.num_samples
+
+
+def seed_worker(worker_id: int, base: int, rank: int) -> None:
+    """``worker_init_fn`` of every loader: torch, numpy and ``random`` in loader worker
+    ``worker_id`` of ``rank`` start from a seed fixed by ``(base, rank, worker_id)``, whoever
+    builds the loader (LightningCLI seeds workers too, a plain Trainer or ``ma2t evaluate`` does
+    not). The samples draw no random numbers today; this keeps a future augmentation
+    reproducible."""
+    seed = (base * 1_000_003 + rank * 1_009 + worker_id) % 2**32
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
 
 
 class ResumableSampler(DistributedSampler):
@@ -536,8 +550,8 @@ class NuScenesDataModule(LightningDataModule):
         world, rank = (trainer.world_size, trainer.global_rank) if trainer else (1, 0)
         sampler: DistributedSampler | None = None
         loader_class = DataLoader
+        seed = int(os.environ.get("PL_GLOBAL_SEED", 0))  # as Lightning's own DDP sampler
         if train:
-            seed = int(os.environ.get("PL_GLOBAL_SEED", 0))  # as Lightning's own DDP sampler
             sampler = ResumableSampler(dataset, world, rank, seed=seed)
             loader_class = ResumableLoader
         elif world > 1:
@@ -551,6 +565,7 @@ class NuScenesDataModule(LightningDataModule):
             collate_fn=collate_samples,
             persistent_workers=self.num_workers > 0,
             drop_last=False,
+            worker_init_fn=functools.partial(seed_worker, base=seed, rank=rank),
         )
 
     def train_dataloader(self) -> DataLoader:

@@ -98,7 +98,9 @@ def lightning_main(args: list[str]) -> LightningCLI:
         NuScenesDataModule,
         args=args,
         save_config_kwargs={"overwrite": True},
-        trainer_defaults={"inference_mode": False},
+        # deterministic algorithms where torch has them (warn where it has none): with the seed,
+        # the same command trains the same weights (tests/test_reproducible.py)
+        trainer_defaults={"inference_mode": False, "deterministic": "warn"},
     )
 
 
