@@ -168,8 +168,9 @@ def test_help_lists_every_command_one_line_each_and_warns_nothing(tmp_path: Path
     done = _run(["--help"], tmp_path)
     assert done.returncode == 0 and done.stderr == ""
     lines = done.stdout.splitlines()
+    width = max(len(name) for name in cli.SUBCOMMANDS) + 2
     for name, line in cli.SUBCOMMANDS.items():
-        assert f"  {name:<12}{line}" in lines
+        assert f"  {name:<{width}}{line}" in lines
     assert cli.DEBUG_ENV in done.stdout
 
 

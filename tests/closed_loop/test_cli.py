@@ -1,0 +1,55 @@
+"""``ma2t closed-loop``: the expert and the constant-velocity planner on the two smoke routes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from ma2t_pl.cli import console_main, main
+
+
+def test_the_cli_runs_the_expert_and_cv_and_writes_the_same_json_twice(tmp_path: Path, capsys):
+    args = ["closed-loop", "--policy", "expert", "cv", "--routes", "smoke", "--no-progress"]
+    document = main([*args, "--workers", "2", "--out", str(tmp_path / "a"), "--gif", "10010045"])
+    assert set(document["rows"]) == {"expert", "cv"}
+    expert = document["rows"]["expert"]["summary"]
+    assert expert["driving_score"] == 100.0 and expert["success_rate"] == 1.0
+    table = (tmp_path / "a" / "table.md").read_text()
+    header = table.splitlines()[0]
+    for column in ("Driving Score", "Success Rate (%)", "Merging", "Overtaking",
+                   "Emergency Brake", "Give Way", "Traffic Sign", "Mean"):  # fmt: skip
+        assert column in header
+    assert "| expert | 100.00 | 100.00 | no routes | no routes |" in table
+    assert (tmp_path / "a" / "expert_10010045.gif").stat().st_size > 1000
+    assert (tmp_path / "a" / "cv_10010045.gif").is_file()
+    # again, one worker: byte for byte the same results
+    main([*args, "--workers", "1", "--out", str(tmp_path / "b")])
+    first = (tmp_path / "a" / "results.json").read_text()
+    assert first == (tmp_path / "b" / "results.json").read_text()
+    saved = json.loads(first)
+    assert [r["route_id"] for r in saved["routes"]] == ["10010045", "10010056"]
+    assert "wall_s" in json.loads((tmp_path / "a" / "timing.json").read_text())
+    assert "Driving Score" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--out", "x"], "give --ckpt CKPT and/or --policy"),
+        (["--policy", "cv", "--routes", "nope", "--out", "x"], "unknown route or route set 'nope'"),
+        (["--policy", "cv", "--workers", "0", "--out", "x"], "must be an integer >= 1"),
+        (["--policy", "tesla", "--out", "x"], "invalid choice: 'tesla'"),
+        (["--ckpt", "missing.ckpt", "--out", "x"], "no such checkpoint file"),
+        (["--policy", "cv", "--gif", "10010000", "--routes", "smoke", "--out", "x"], "not one of"),
+        (["--policy", "cv", "--blind-planner", "b.pt", "--out", "x"], "is for --policy blind"),
+    ],
+)
+def test_bad_options_are_one_clear_line(tmp_path: Path, capsys, args, message, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as stop:
+        console_main(["closed-loop", *args])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
