@@ -73,6 +73,7 @@ MIN_ROUTE_M = 20.0
 MIN_END_SPEED = 2.0  # m/s: the expert passes a route's end moving
 START_MARGIN_M = 5.0  # m beyond the comfortable stopping distance to the first stop line
 ROUTE_STEP_M = 1.0  # Bench2Drive's route density
+NODE_TURN = math.radians(15.0)  # a target node every this much of a curve
 CONTACT_RANGE_M = 20.0  # centres farther apart than this cannot touch
 COLLISION_MARGIN_M = 0.0  # any overlap is a contact, as CARLA's collision sensor
 
@@ -172,11 +173,16 @@ def route_from_setup(spec: RouteSpec, setup: SceneSetup) -> Route:
             yaw = float(pose[2])
             centre = pose[:2] + (APPROACH + hw) * np.array([np.cos(yaw), np.sin(yaw)])
             squares.append((centre, yaw, hw))
-    # Bench2Drive's road option changes where the route enters and leaves a junction: a node
-    # there keeps the target point on the turn instead of across it
+    # Bench2Drive's road option changes where the route enters and leaves a junction, and a
+    # node every NODE_TURN of the road's curves: either keeps the target point on the road
+    # instead of across a turn or a curve (docs/closed_loop.md)
     in_junction = np.array([in_squares(p, squares) for p in points])
     keep = np.zeros(len(points), dtype=bool)
     keep[1:] = in_junction[1:] != in_junction[:-1]
+    heading = np.unwrap(path.pose(arcs)[1])
+    turning = np.abs(np.diff(heading, prepend=heading[:1]))
+    turned = np.floor(np.cumsum(turning) / NODE_TURN)  # 0, 1, 2, ... at every NODE_TURN
+    keep[1:] |= turned[1:] != turned[:-1]
     nodes = points[downsample_route(points, 50.0, keep)]
     first_junction = None
     if in_junction.any():
