@@ -4,7 +4,8 @@ policies, score them as Bench2Drive does, write ``results.json``, ``table.md`` a
 ``ma2t closed-loop --ckpt runs/vanilla_uniad_mini/checkpoints/last.ckpt --policy expert cv
 --out closed_loop/`` runs every default route (``--routes``) with the model and the two reference
 policies, ``--workers`` routes at a time, and writes one table row per policy. The same command
-writes the same ``results.json`` byte for byte (the wall times go to ``timing.json``).
+writes the same ``results.json`` byte for byte (the wall times go to ``timing.json``); each
+row's route results are also written to ``rows/NAME.json`` as soon as the row is done.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from ma2t_pl.closed_loop.runner import (
     results_document,
     run_routes,
 )
+from ma2t_pl.closed_loop.scoring import results_to_json
 
 BLIND_FILE = "blind_planner.pt"
 
@@ -174,6 +176,9 @@ def closed_loop_main(args: list[str]) -> dict[str, Any]:
         start = time.perf_counter()
         rows[spec.name] = run_routes(routes, spec, ns.workers, progress=not ns.no_progress)
         timing[spec.name] = round(time.perf_counter() - start, 1)
+        # each row's results as soon as they exist (scoring.results_from_json reads them)
+        (ns.out / "rows").mkdir(exist_ok=True)
+        (ns.out / "rows" / f"{spec.name}.json").write_text(results_to_json(rows[spec.name]))
     meta = {
         "route_seed": sorted({r.seed for r in routes}),
         "route_sets": ns.routes,

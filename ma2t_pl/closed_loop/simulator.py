@@ -52,7 +52,7 @@ from datamodules.world import ANNOTATION_RADIUS, SIM_HZ, SceneSetup, build_scene
 from ma2t_pl.closed_loop import vehicle
 from ma2t_pl.closed_loop.collisions import CollisionFilter
 from ma2t_pl.closed_loop.controller import PIDController
-from ma2t_pl.closed_loop.frames import Pose, replan_frame, world_to_lidar
+from ma2t_pl.closed_loop.frames import Pose, lidar_to_world, replan_frame, world_to_lidar
 from ma2t_pl.closed_loop.progress import RouteProgress
 from ma2t_pl.closed_loop.route_planner import TargetPointPlanner, downsample_route
 from ma2t_pl.closed_loop.rules import RedLightTest, StopSignTest
@@ -131,7 +131,7 @@ class Route:
     points: np.ndarray  # [N, 2] the route, every ROUTE_STEP_M along the ego's lane centre
     nodes: np.ndarray  # [K, 2] Bench2Drive's sparse route: the target points
     length_m: float
-    first_junction_m: float | None  # along the route to its first junction square
+    first_junction_m: float | None  # along the route to its first stop line or junction
     lane_offset: float  # the ego lane's offset right of the road's centre line
     squares: list[tuple[np.ndarray, float, float]]  # junction squares: centre, yaw, half size
     speed_limit: float  # the road's (the scene's cruise speed)
@@ -184,9 +184,14 @@ def route_from_setup(spec: RouteSpec, setup: SceneSetup) -> Route:
     turned = np.floor(np.cumsum(turning) / NODE_TURN)  # 0, 1, 2, ... at every NODE_TURN
     keep[1:] |= turned[1:] != turned[:-1]
     nodes = points[downsample_route(points, 50.0, keep)]
-    first_junction = None
-    if in_junction.any():
-        first_junction = float(np.argmax(in_junction)) * ROUTE_STEP_M
+    # the first junction: where the route first enters a junction square or crosses a stop
+    # line (3-4.5 m before a square; CARLA's junctions begin at their stop lines)
+    starts = [float(np.argmax(in_junction)) * ROUTE_STEP_M] if in_junction.any() else []
+    for control in setup.controls:
+        s = line_crossing(path, control)
+        if s is not None and s0 < s <= s0 + length:
+            starts.append(s - s0)
+    first_junction = min(starts) if starts else None
     lane = next(k for k, lane in enumerate(layout.forward_lanes) if lane is path)
     abilities = route_abilities(setup, s0, length, tags)
     return Route(
@@ -579,8 +584,6 @@ class ClosedLoop:
         infractions: list[Infraction],
         obs: Observation | None,
     ) -> KeyframeRecord:
-        from ma2t_pl.closed_loop.frames import lidar_to_world
-
         st = self.sim.state()
         near = np.flatnonzero(np.linalg.norm(st.xy - st.xy[0], axis=1) < 70.0)
         near = near[near > 0]
@@ -594,7 +597,6 @@ class ClosedLoop:
             (c.points.copy(), c.state(self.time) if c.plan else "stop")
             for c in self.route.setup.controls
         ]
-        front = None
         images = obs.batch.get("img") if obs is not None else None
         if images is not None:
             front = (images[0, 0].transpose(1, 2, 0) * 255 + 0.5).astype(np.uint8)

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from ma2t_pl.cli import console_main, main
+from ma2t_pl.closed_loop.scoring import results_from_json
 
 
 def test_the_cli_runs_the_expert_and_cv_and_writes_the_same_json_twice(tmp_path: Path, capsys):
@@ -31,6 +32,8 @@ def test_the_cli_runs_the_expert_and_cv_and_writes_the_same_json_twice(tmp_path:
     saved = json.loads(first)
     assert [r["route_id"] for r in saved["routes"]] == ["10010045", "10010056"]
     assert "wall_s" in json.loads((tmp_path / "a" / "timing.json").read_text())
+    rows = results_from_json((tmp_path / "a" / "rows" / "cv.json").read_text())
+    assert [r.to_dict() for r in rows] == saved["rows"]["cv"]["results"]
     assert "Driving Score" in capsys.readouterr().out
 
 

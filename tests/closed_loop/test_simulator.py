@@ -211,7 +211,10 @@ def test_a_model_gets_the_data_layout_and_its_own_history(red_route, history):
 
 def test_the_smoke_routes_abilities_are_the_worlds():
     for spec in SMOKE_ROUTES:
-        assert build_route(spec).abilities == spec.abilities
+        route = build_route(spec)
+        assert route.abilities == spec.abilities
+        if "traffic_signs" in spec.abilities:  # Bench2Drive's traffic-sign rule needs it
+            assert 0.0 < route.first_junction_m < route.length_m
 
 
 @pytest.mark.slow
@@ -220,6 +223,8 @@ def test_the_default_routes_abilities_are_the_worlds():
     for spec in DEFAULT_ROUTES:
         route = build_route(spec)
         assert route.abilities == spec.abilities, spec.route_id
+        if "traffic_signs" in spec.abilities:
+            assert route.first_junction_m is not None, spec.route_id
         assert 20.0 <= spec.duration_s <= 60.0
         assert spec.seed != 0
     for ability in ("emergency_brake", "traffic_signs"):
