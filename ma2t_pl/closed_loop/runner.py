@@ -82,11 +82,17 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(spec: PolicySpec) -> None:
+    """A pool process: one thread each, so the workers share the cores."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if spec.kind in ("blind", "model"):
         import torch
 
         torch.set_num_threads(1)
+    _load_policy(spec)
+
+
+def _load_policy(spec: PolicySpec) -> None:
+    """The policy of this process; in the caller's own process its thread settings stay."""
     _WORKER["policy"] = spec.build()
     _WORKER["image_size"] = spec.image_size
 
@@ -109,7 +115,7 @@ def run_routes(
     results: dict[str, RouteResult] = {}
     try:
         if workers == 1:
-            _init_worker(policy)
+            _load_policy(policy)
             for route in routes:
                 results[route.route_id] = _run_one(route)
                 bar.update()
