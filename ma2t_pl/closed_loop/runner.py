@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -97,6 +98,23 @@ def _load_policy(spec: PolicySpec) -> None:
     _WORKER["image_size"] = spec.image_size
 
 
+@contextmanager
+def _one_torch_thread(kind: str) -> Iterator[None]:
+    """One torch thread while a model or the blind planner runs in the caller's process, as in
+    a pool process (the same results whatever ``workers``), and the caller's count restored."""
+    if kind not in ("blind", "model"):
+        yield
+        return
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _run_one(route: RouteSpec) -> RouteResult:
     from ma2t_pl.closed_loop.simulator import run_route
 
@@ -116,9 +134,10 @@ def run_routes(
     try:
         if workers == 1:
             _load_policy(policy)
-            for route in routes:
-                results[route.route_id] = _run_one(route)
-                bar.update()
+            with _one_torch_thread(policy.kind):
+                for route in routes:
+                    results[route.route_id] = _run_one(route)
+                    bar.update()
         else:
             with get_context("spawn").Pool(
                 min(workers, len(routes)), initializer=_init_worker, initargs=(policy,)

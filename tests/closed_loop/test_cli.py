@@ -56,3 +56,34 @@ def test_bad_options_are_one_clear_line(tmp_path: Path, capsys, args, message, m
     assert stop.value.code == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+def test_a_checkpoint_and_the_blind_planner_drive_a_route(tmp_path: Path):
+    import torch
+    import yaml
+
+    from ma2t_pl.baselines import BlindPlanner
+    from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path
+    from ma2t_pl.closed_loop.policies import save_blind_planner
+    from ma2t_pl.models import UniADMini
+
+    torch.manual_seed(0)
+    tiny = {"dim": 16, "bev_size": [8, 8], "num_queries": 8, "num_map_queries": 4}
+    model = UniADMini(**tiny)
+    ckpt = tmp_path / "tiny.ckpt"
+    state = {f"model.{k}": v for k, v in model.state_dict().items()}
+    torch.save({"state_dict": state, MODEL_CLASS_KEY: class_path(model)}, ckpt)
+    config = tmp_path / "tiny.yaml"
+    section = {"class_path": "ma2t_pl.models.UniADMini", "init_args": tiny}
+    config.write_text(yaml.safe_dump({"model": {"model": section}}))
+    planner = BlindPlanner(4)
+    planner.status_mean, planner.status_std = torch.zeros(4), torch.ones(4)
+    save_blind_planner(planner, tmp_path / "blind.pt", steps=1)
+    threads = torch.get_num_threads()
+    args = ["closed-loop", "--ckpt", str(ckpt), "--config", str(config), "--policy", "blind"]
+    args += ["--blind-planner", str(tmp_path / "blind.pt"), "--routes", "10010045"]
+    one = main([*args, "--workers", "1", "--no-progress", "--out", str(tmp_path / "one")])
+    assert torch.get_num_threads() == threads  # the caller's thread count is left as it was
+    assert set(one["rows"]) == {"blind", "tiny"}
+    two = main([*args, "--workers", "2", "--no-progress", "--out", str(tmp_path / "two")])
+    assert one["rows"] == two["rows"]
