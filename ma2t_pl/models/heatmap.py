@@ -239,9 +239,8 @@ class DenseOffsetHead(CellMapHead):
 
     A peak marks a whole BEV cell (2 m on the default grid); with the offset regressed from the
     attended query alone the centres stayed 0.85 m off on average, about what the cell's own
-    spread gives (0.77 m). This map learns the offset densely from the BEV features at the cell
-    (0.76 m in the one run so far, docs/vanilla_models.md). A query's centre is its peak cell's
-    centre plus the map there plus the box head's residual.
+    spread gives (0.77 m). This map learns the offset densely from the BEV features at the cell.
+    A query's centre is its peak cell's centre plus the map there plus the box head's residual.
     """
 
 
