@@ -269,6 +269,27 @@ def _attribute(actor: Actor, speed: float) -> str:
     return "vehicle.moving" if speed > 0.3 else "vehicle.stopped"
 
 
+def agent_state(
+    actor: Actor, st: ActorState, i: int, brake_lights: bool, distance: float
+) -> AgentState:
+    """Actor ``i`` of state ``st`` as an annotation; ``distance`` to the ego sets its
+    visibility."""
+    h = actor.size[2]
+    speed = float(st.speed[i])
+    yaw = float(st.yaw[i])
+    return AgentState(
+        instance_id=actor.instance_id,
+        category=actor.category,
+        size=actor.size,
+        center=(float(st.xy[i, 0]), float(st.xy[i, 1]), h / 2),
+        yaw=yaw,
+        velocity=(speed * float(np.cos(yaw)), speed * float(np.sin(yaw))),
+        attribute=_attribute(actor, speed),
+        visibility="4" if distance < 30 else ("3" if distance < 45 else "2"),
+        brake_lights=brake_lights,
+    )
+
+
 def scene_name(seed: int, index: int) -> str:
     return f"synth-{seed}-{index:04d}"
 
@@ -366,21 +387,7 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
             seen = np.flatnonzero(near[:, i])
             if len(seen) == 0 or not (seen[0] <= t <= seen[-1]):
                 continue  # annotated over one contiguous stretch of frames
-            w, length, h = actor.size
-            speed = float(st.speed[i])
-            agents.append(
-                AgentState(
-                    instance_id=actor.instance_id,
-                    category=actor.category,
-                    size=actor.size,
-                    center=(float(st.xy[i, 0]), float(st.xy[i, 1]), h / 2),
-                    yaw=float(st.yaw[i]),
-                    velocity=(speed * float(np.cos(st.yaw[i])), speed * float(np.sin(st.yaw[i]))),
-                    attribute=_attribute(actor, speed),
-                    visibility="4" if dist[t, i] < 30 else ("3" if dist[t, i] < 45 else "2"),
-                    brake_lights=bool(lamps[t][i]),
-                )
-            )
+            agents.append(agent_state(actor, st, i, bool(lamps[t][i]), float(dist[t, i])))
         time = t / KEYFRAME_HZ
         window = causes[t * steps_per_sample : t * steps_per_sample + horizon]
         frames.append(

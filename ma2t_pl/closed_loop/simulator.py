@@ -44,11 +44,11 @@ from datamodules.nuscenes_writer import JPEG_QUALITY
 from datamodules.render import Renderer, ground_texture, random_lighting
 from datamodules.rig import LIDAR_TRANSLATION, lidar_calibration
 from datamodules.roads import APPROACH, LANE_WIDTH, PATH_STEP, lane_offsets
-from datamodules.scene_types import AgentState, Frame
+from datamodules.scene_types import Frame
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, KEYFRAME_HZ, PLAN_STEPS
 from datamodules.targets import camera_targets, planning_command
 from datamodules.traffic_control import YELLOW_STOP_DECEL, line_crossing, props_at
-from datamodules.world import ANNOTATION_RADIUS, SIM_HZ, SceneSetup, build_scene
+from datamodules.world import ANNOTATION_RADIUS, SIM_HZ, SceneSetup, agent_state, build_scene
 from ma2t_pl.closed_loop import vehicle
 from ma2t_pl.closed_loop.collisions import CollisionFilter
 from ma2t_pl.closed_loop.controller import PIDController
@@ -373,21 +373,9 @@ class ClosedLoop:
         lamps = self.sim.brake_lights()
         agents = []
         for i, actor in enumerate(self.route.setup.actors[1:], start=1):
-            if np.linalg.norm(st.xy[i] - st.xy[0]) >= ANNOTATION_RADIUS:
-                continue
-            w, length, h = actor.size
-            v = float(st.speed[i])
-            agents.append(
-                AgentState(
-                    instance_id=actor.instance_id,
-                    category=actor.category,
-                    size=actor.size,
-                    center=(float(st.xy[i, 0]), float(st.xy[i, 1]), h / 2),
-                    yaw=float(st.yaw[i]),
-                    velocity=(v * math.cos(st.yaw[i]), v * math.sin(st.yaw[i])),
-                    brake_lights=bool(lamps[i]),
-                )
-            )
+            distance = float(np.linalg.norm(st.xy[i] - st.xy[0]))
+            if distance < ANNOTATION_RADIUS:
+                agents.append(agent_state(actor, st, i, bool(lamps[i]), distance))
         return Frame(
             timestamp_us=round(self.time * 1e6),
             ego_translation=(self.ego.x, self.ego.y, 0.0),
