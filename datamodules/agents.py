@@ -14,8 +14,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from datamodules.maneuvers import GATE_ACCEL, Gate, time_to_cover
 from datamodules.roads import PATH_EXTENSION, PATH_STEP, Path
-from datamodules.traffic_control import GREEN, STOP_SIGN, StopControl, StopRules
+from datamodules.traffic_control import (
+    GREEN,
+    REACTION_TIME,
+    STOP_SIGN,
+    TRAFFIC_LIGHT,
+    StopControl,
+    StopRules,
+)
 
 VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
 LOOKAHEAD_POINTS = 24
@@ -101,7 +109,8 @@ class Simulation:
 
     ``controls`` are the junctions' stop lines, which every vehicle obeys by
     :class:`~datamodules.traffic_control.StopRules` (``priority``: the traffic a
-    stop sign yields to, by junction). After each step ``ego_cause`` names what bound the
+    stop sign yields to, by junction); ``gates`` the ego's manoeuvres across other streams
+    (:mod:`datamodules.maneuvers`), each holding it until the gap is there. After each step ``ego_cause`` names what bound the
     ego's acceleration (a tag such as ``"red_light"``, ``"pedestrian"``, ``"lead_braking"``;
     ``""`` on a free road) and ``accel`` holds every actor's acceleration.
 
@@ -117,6 +126,7 @@ class Simulation:
         actors: list[Actor],
         controls: list[StopControl] | None = None,
         priority: dict[int, list[int]] | None = None,
+        gates: list[Gate] | None = None,
     ) -> None:
         if not actors or actors[0].kind != VEHICLE:
             raise ValueError("Simulation needs the ego vehicle as actor 0")
@@ -155,6 +165,7 @@ class Simulation:
         ignores = np.array([a.ignores_signals for a in actors])
         self.rules = StopRules(self.controls, vehicle_paths, ignores, dict(priority or {}))
         self.accel = np.zeros(len(actors))
+        self.gates = list(gates or [])
         self.ego_cause = ""
         self.ego_pose: tuple[np.ndarray, float] | None = None  # box centre, yaw (set_ego)
 
@@ -271,6 +282,7 @@ class Simulation:
             n = slot[self.rules.actor[r]]
             if line_gap[r] < gap[n]:
                 gap[n], lead_v[n], blocker[n], line_of[n] = line_gap[r], 0.0, -1, r
+        gate_tag = self._hold_at_gates(gap, lead_v, blocker, line_stop)
         _, _, vlim = self._lookup(self.path_index[veh], self.s[veh])
         factor = np.ones(len(veh))
         for n, i in enumerate(veh):
@@ -283,7 +295,11 @@ class Simulation:
         free = idm_acceleration(v[:1], v_des[:1], np.full(1, np.inf), np.zeros(1))[0]
         self.ego_cause = ""
         if free - acc[0] > BINDING_ACCEL or (v[0] < 0.1 and np.isfinite(gap[0])):
-            self.ego_cause = self._cause(st, int(blocker[0]), int(line_of[0]))
+            self.ego_cause = gate_tag or self._cause(st, int(blocker[0]), int(line_of[0]))
+        if not self.ego_cause:  # driving through a manoeuvre the cameras decided
+            for g in self.gates:
+                if g.zone[0] <= self.s[0] <= g.s_clear:
+                    self.ego_cause = g.tag
         new_v = np.maximum(v + acc * dt, 0.0)
         held = (self.s[0], self.v[0], self.accel[0])
         self.accel[veh] = (new_v - v) / dt
@@ -304,6 +320,66 @@ class Simulation:
             self.v[walk] = np.where(going, self.v0[walk], 0.0)
             self.s[walk] += self.v[walk] * dt
         self.time += dt
+
+    def _hold_at_gates(
+        self, gap: np.ndarray, lead_v: np.ndarray, blocker: np.ndarray, line_stop: np.ndarray
+    ) -> str:
+        """Opens the ego's gates it is close enough to decide at and finds the gap for; a gate
+        it must wait at becomes a standing obstacle for its IDM (slot 0 of ``gap``), and its
+        tag is returned if it binds."""
+        held = ""
+        for g in self.gates:
+            if g.open:
+                continue
+            g_gap = g.s_gate - self.s[0] - self.front[0]
+            if g_gap < -0.5:  # driven past it from outside (a closed loop's ego)
+                g.open = True
+                continue
+            if not g.decides(g_gap, self.v0[0]):
+                continue  # too far to tell: the ego drives on
+            if g.clear(
+                self._ego_gate_times(g),
+                self.s,
+                self.v,
+                self.v0,
+                self.front,
+                self.size[:, 1],
+                *self._red_release(line_stop),
+                IDM_MAX_ACCEL,
+            ):
+                g.open = True
+                continue
+            if g_gap < gap[0]:
+                gap[0], lead_v[0], blocker[0], held = g_gap, 0.0, -1, g.tag
+        return held
+
+    def _ego_gate_times(self, gate: Gate) -> tuple[float, float]:
+        """Seconds the ego needs from now to enter and to clear ``gate``'s stretch, pulling out
+        at ``GATE_ACCEL`` up to the lower of its desired speed and the curves' limits."""
+        grid = np.arange(self.s[0], max(gate.s_clear, self.s[0]) + PATH_STEP, PATH_STEP)
+        _, _, vlim = self._lookup(np.full(len(grid), self.path_index[0]), grid)
+        top = min(float(self.v0[0]), float(vlim.min()))
+        v = float(self.v[0])
+        enter = time_to_cover(gate.s_enter - self.s[0] - self.front[0], v, top, GATE_ACCEL)
+        return enter, time_to_cover(gate.s_clear - self.s[0], v, top, GATE_ACCEL)
+
+    def _red_release(self, line_stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per actor: seconds the nearest red light ahead still holds it (until green plus the
+        drivers' reaction time; 0 for those no light holds) and the arc length of its line."""
+        release = np.zeros(len(self.actors))
+        at = np.full(len(self.actors), np.inf)
+        for r in np.flatnonzero(line_stop):
+            control = self.controls[self.rules.control[r]]
+            a = self.rules.actor[r]
+            if (
+                control.kind != TRAFFIC_LIGHT
+                or control.plan is None
+                or self.rules.s_line[r] > at[a]
+            ):
+                continue
+            green = control.plan.next_change(control.group, self.time, GREEN)
+            release[a], at[a] = green - self.time + REACTION_TIME, self.rules.s_line[r]
+        return release, at
 
     def _vehicle_ahead(self, st: ActorState, walk: np.ndarray) -> np.ndarray:
         """Per walker: a vehicle fills the step ahead of it or will within

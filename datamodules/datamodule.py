@@ -51,8 +51,9 @@ from datamodules.spec import (
 # files for the same seed, so an older dataroot in the cache is never taken for the current one
 # (v2: the CAN bus expansion, which gives the ego's speed at a scene's first sample; v3: lanes,
 # their centrelines and the lane graph in the map expansion, every other file as in v2; v4: the
-# scenario world: traffic lights, stop signs, brake lamps, the synthetic expansion's labels).
-SYNTHETIC_FORMAT = "v4"
+# scenario world: traffic lights, stop signs, brake lamps, the synthetic expansion's labels; v5:
+# the manoeuvres: overtaking, merging and give-way scenes, their tags in the labels).
+SYNTHETIC_FORMAT = "v5"
 _PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
 _STRINGS = ("sample_token", "scene_token")
 

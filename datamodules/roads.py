@@ -21,6 +21,9 @@ LANE_WIDTH = 3.5
 SHOULDER = 2.2  # drivable strip right of the outer lane, where cars park
 APPROACH = 10.0  # straight road in a junction piece before and after the crossing square
 STUB = 40.0  # length of the cross-road arms the route does not take
+# the arm straight ahead of a signalised left turn: long enough to show the oncoming traffic
+# the ego must let by (datamodules.maneuver_scenarios)
+ONCOMING_ARM = 90.0
 PATH_STEP = 0.5  # metres between path points
 PATH_EXTENSION = 120.0  # straight run added at both ends so agents never leave their path
 
@@ -150,6 +153,11 @@ def _piece_local(piece: Piece, offset: float, half_width: float) -> tuple[np.nda
     end = np.array([cx + s * offset, s * reach])
     radius = half_width + s * offset + APPROACH / 2
     return _corner(start, corner, end, radius), np.array([cx, s * reach, s * np.pi / 2])
+
+
+def has_oncoming_arm(piece: Piece) -> bool:
+    """A signalised left turn: its straight-on arm carries oncoming through traffic."""
+    return piece.kind == "junction" and piece.turn == 1 and piece.control == "light"
 
 
 def lane_offsets(lanes: int) -> list[float]:
@@ -404,6 +412,8 @@ def _add_map(layout: Layout, poses: list[np.ndarray]) -> None:
         for turn, ang in ((0, 0.0), (1, np.pi / 2), (-1, -np.pi / 2)):
             arm_pose = np.concatenate([_to_global(centre[None], pose)[0], [pose[2] + ang]])
             length = APPROACH if turn == piece.turn else STUB
+            if turn == 0 and has_oncoming_arm(piece):
+                length = ONCOMING_ARM
             layout.map.drivable_polygons.append(_rect(arm_pose, hw, hw + length, -hw, hw))
             arm = _to_global(_line(np.array([hw, 0.0]), np.array([hw + length, 0.0])), arm_pose)
             _road_markings(layout, arm)

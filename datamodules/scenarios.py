@@ -13,6 +13,10 @@ Each scenario belongs to one of Bench2Drive's abilities (``tools/ability_benchma
 * ``lead_hard_brake`` (emergency_brake): a vehicle ahead in the ego's lane brakes hard, its
   brake lamps lit.
 
+and the manoeuvres of :mod:`datamodules.maneuver_scenarios`: ``broken_down_vehicle`` and
+``construction_zone`` (overtaking), ``parking_exit`` (merging), ``unprotected_left_turn``
+(give way).
+
 The world's own ego driver is the expert of every scenario: the same IDM and stop rules as all
 traffic (:mod:`datamodules.agents`, :mod:`datamodules.traffic_control`), which stop it for
 every obstacle in its corridor and every line that demands a stop.
@@ -28,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from datamodules import maneuver_scenarios
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
+from datamodules.maneuver_scenarios import Manoeuvre
 from datamodules.roads import PATH_STEP, Layout, resample
 from datamodules.scene_types import SampleScenario
 from datamodules.spec import STOP_RULE_NAMES, STOP_RULE_RED_LIGHT, STOP_RULE_STOP_SIGN
@@ -48,10 +54,12 @@ CATALOGUE: dict[str, str] = {
     "red_light_runner": "emergency_brake",
     "pedestrian_behind_parked": "emergency_brake",
     "lead_hard_brake": "emergency_brake",
+    **maneuver_scenarios.CATALOGUE,
 }
 # cause tag -> ability, in priority order; tags absent here (lead_vehicle) are camera-decided
 # but belong to no ability
 ABILITY_OF_TAG: dict[str, str] = {
+    **maneuver_scenarios.TAGS,
     "red_light": "traffic_signs",
     "yellow_light": "traffic_signs",
     "green_light": "traffic_signs",  # still standing in the reaction time after green
@@ -60,7 +68,6 @@ ABILITY_OF_TAG: dict[str, str] = {
     "pedestrian": "emergency_brake",
     "crossing_vehicle": "emergency_brake",
     "lead_braking": "emergency_brake",
-    "static_obstacle": "overtaking",
 }
 CAMERA_TAGS = (*ABILITY_OF_TAG, "lead_vehicle")  # causes only the cameras show
 RUNNER_P = 0.5
@@ -82,13 +89,22 @@ def _ahead(ego: Actor, controls: list[StopControl], reach: float) -> list[StopCo
 
 
 def place(
-    sp: Any, layout: Layout, controls: list[StopControl], ego: Actor, cruise: float, duration: float
-) -> list[str]:
-    """Add the scenario actors to spawner ``sp``; returns the names of the scenarios placed."""
+    sp: Any,
+    layout: Layout,
+    controls: list[StopControl],
+    ego: Actor,
+    cruise: float,
+    duration: float,
+    planned: maneuver_scenarios.Plan,
+) -> tuple[list[str], list[Manoeuvre]]:
+    """Add the scenario actors to spawner ``sp`` (a manoeuvre may also change the ego's path
+    and start); returns the names of the scenarios placed and the manoeuvres among them."""
     rng = sp.rng
     reach = cruise * duration + 10.0
+    lane = ego.path
+    manoeuvres = maneuver_scenarios.place(sp, layout, controls, ego, cruise, reach, planned)
+    names = [m.name for m in manoeuvres]
     met = _ahead(ego, controls, reach)
-    names = []
     if any(c.kind == TRAFFIC_LIGHT for c in met):
         names.append("signalised_junction")
     if any(c.kind == STOP_SIGN for c in met):
@@ -96,11 +112,16 @@ def place(
     lights = [c for c in met if c.kind == TRAFFIC_LIGHT]
     if lights and rng.random() < RUNNER_P and _red_light_runner(sp, layout, lights[0]):
         names.append("red_light_runner")
-    if rng.random() < HIDDEN_PEDESTRIAN_P and _hidden_pedestrian(sp, layout, ego, cruise, reach):
+    pulls_out = any(m.base is not None for m in manoeuvres)
+    if (
+        rng.random() < HIDDEN_PEDESTRIAN_P
+        and not pulls_out
+        and _hidden_pedestrian(sp, layout, ego, cruise, reach)
+    ):
         names.append("pedestrian_behind_parked")
-    if any(a.path is ego.path and a.events and a.s > ego.s for a in sp.actors[1:]):
+    if any(a.path is lane and a.events and a.s > ego.s for a in sp.actors[1:]):
         names.append("lead_hard_brake")
-    return names
+    return names, manoeuvres
 
 
 def _red_light_runner(sp: Any, layout: Layout, control: StopControl) -> bool:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datamodules import scenarios
+from datamodules import maneuver_scenarios, scenarios
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, ActorState, Simulation
 from datamodules.collisions import box_corners, overlaps
 from datamodules.roads import PATH_EXTENSION, PATH_STEP, Layout, Path, build_layout, resample
@@ -318,15 +318,17 @@ def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCEN
     lanes, (v_lo, v_hi) = ROAD_TYPES[road_type]
     cruise = float(rng.uniform(v_lo, v_hi))
     duration = samples_per_scene / KEYFRAME_HZ
+    planned = maneuver_scenarios.plan(rng)
     layout = build_layout(
         rng,
         lanes,
         route_length=cruise * duration + 160.0,
         junction_p=scenarios.JUNCTION_P,
-        first_line=scenarios.FIRST_STRAIGHT,
+        first_line=planned.first_straight(scenarios.FIRST_STRAIGHT),
     )
     controls = junction_controls(layout, rng)
-    ego_path = layout.forward_lanes[int(rng.integers(0, lanes))]
+    ego_lane = 0 if planned.parking_exit else int(rng.integers(0, lanes))
+    ego_path = layout.forward_lanes[ego_lane]
     sp = _Spawner(rng, name)
     start_speed = 0.0 if rng.random() < 0.1 else cruise * float(rng.uniform(0.5, 1.0))
     ego = Actor(
@@ -342,9 +344,10 @@ def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCEN
     )
     sp.actors.append(ego)
     _populate(sp, layout, ego, cruise, duration)
-    placed = scenarios.place(sp, layout, controls, ego, cruise, duration)
+    placed, manoeuvres = scenarios.place(sp, layout, controls, ego, cruise, duration, planned)
     priority = scenarios.priority_traffic(controls, sp.actors)
-    sim = Simulation(sp.actors, controls, priority)
+    gates = maneuver_scenarios.gates(manoeuvres, sp.actors)
+    sim = Simulation(sp.actors, controls, priority, gates)
     return SceneSetup(name, road_type, lanes, layout, sp.actors, sim, controls, placed)
 
 
