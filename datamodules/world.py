@@ -72,10 +72,12 @@ class _Spawner:
 
     def __init__(self, rng: np.random.Generator, name: str) -> None:
         self.rng, self.name, self.actors = rng, name, []
+        self.serial = 0  # the next id's number: never reused, though a scenario removes actors
 
     def add(self, category: str, kind: int, **kwargs: object) -> Actor:
+        self.serial = max(self.serial, len(self.actors)) + 1  # the ego, appended directly, is 0
         actor = Actor(
-            f"{self.name}/{len(self.actors):03d}",
+            f"{self.name}/{self.serial - 1:03d}",
             category,
             _size(self.rng, category),
             kind,

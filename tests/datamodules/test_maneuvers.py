@@ -162,5 +162,8 @@ def test_every_manoeuvre_of_the_catalogue_occurs_and_its_expert_never_collides()
     found = _first_scenes(seed=5, limit=40)
     assert set(found) == set(MANOEUVRES)
     for name, index in found.items():
-        hits = expert_collisions(build_scene(5, index), 230)
+        setup = build_scene(5, index)
+        ids = [a.instance_id for a in setup.actors]
+        assert len(set(ids)) == len(ids), f"{name} (scene {index}): an instance id repeats"
+        hits = expert_collisions(setup, 230)
         assert not hits, f"{name} (scene {index}): the expert ego collided: {hits[:3]}"
