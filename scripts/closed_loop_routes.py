@@ -4,11 +4,10 @@ The rule, so that the set is reproducible and blind to how any policy drives: sc
 0, 1, 2, ...`` of world seed ``--seed`` (1000; the training data is seed 0) with duration
 ``DURATIONS[index % 5]`` (20, 25, 30, 35 or 40 s) becomes a route
 (:func:`ma2t_pl.closed_loop.simulator.build_route`) unless the world's expert drives less than
-``MIN_ROUTE_M`` in it or it needs an ability the world cannot test (an obstacle the expert can
-only wait behind, ``overtaking``); routes are taken in index order until there are ``--routes``
-(40) of them with at least ``--per-ability`` (8) for every ability the world has
-(``emergency_brake``, ``traffic_signs``); once the count is reached, only routes with a missing
-ability are added. No policy is run: the expert's closed-loop score does not pick routes.
+``MIN_ROUTE_M`` in it; routes are taken in index order until there are ``--routes`` (40) of
+them with at least ``--per-ability`` (8) for every one of Bench2Drive's five abilities; once
+the count is reached, only routes with a missing ability are added. No policy is run: the
+expert's closed-loop score does not pick routes.
 
 ``python scripts/closed_loop_routes.py`` prints the ``DEFAULT_ROUTES`` entries of
 ``ma2t_pl/closed_loop/routes.py`` and a summary.
@@ -19,12 +18,11 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 
-from ma2t_pl.closed_loop.routes import ROUTE_SEED, RouteSpec, route_id
+from datamodules.spec import ABILITIES
+from ma2t_pl.closed_loop.routes import ROUTE_SEED, SHORT_NAMES, RouteSpec, route_id
 from ma2t_pl.closed_loop.simulator import build_route
 
 DURATIONS = (20.0, 25.0, 30.0, 35.0, 40.0)
-WORLD_ABILITIES = ("emergency_brake", "traffic_signs")
-SHORT = {"emergency_brake": "EB", "traffic_signs": "TS"}
 
 
 def candidates(seed: int):
@@ -52,14 +50,11 @@ def main() -> None:
     for index, duration, route, why in candidates(ns.seed):
         if index >= ns.max_index:
             raise SystemExit(f"not enough routes below index {ns.max_index}: {counts}")
-        missing = [a for a in WORLD_ABILITIES if counts[a] < ns.per_ability]
+        missing = [a for a in ABILITIES if counts[a] < ns.per_ability]
         if len(chosen) >= ns.routes and not missing:
             break
         if route is None:
             print(f"# skip {index}: {why}")
-            continue
-        if "overtaking" in route.abilities:
-            print(f"# skip {index}: needs overtaking ({route.expert_tags})")
             continue
         if len(chosen) >= ns.routes and not set(missing) & set(route.abilities):
             continue
@@ -67,7 +62,7 @@ def main() -> None:
         counts.update(route.abilities)
     print("DEFAULT_ROUTES: tuple[RouteSpec, ...] = (")
     for index, duration, route in chosen:
-        args = ", ".join([str(index), f"{duration:g}", *(SHORT[a] for a in route.abilities)])
+        args = ", ".join([str(index), f"{duration:g}", *(SHORT_NAMES[a] for a in route.abilities)])
         print(
             f"    _route({args}),  # {route.length_m:.0f} m; "
             f"{', '.join(route.setup.scenarios) or 'no scenario'}; "

@@ -53,7 +53,14 @@ def _route(index: int, duration_s: float, *abilities: str, seed: int = ROUTE_SEE
     return RouteSpec(route_id(seed, index), seed, index, float(duration_s), tuple(abilities))
 
 
-EB, TS = "emergency_brake", "traffic_signs"
+MG, OT, EB, GW, TS = ABILITIES  # merging, overtaking, emergency_brake, give_way, traffic_signs
+SHORT_NAMES = {
+    "merging": "MG",
+    "overtaking": "OT",
+    "emergency_brake": "EB",
+    "give_way": "GW",
+    "traffic_signs": "TS",
+}
 
 # fmt: off
 DEFAULT_ROUTES: tuple[RouteSpec, ...] = (
@@ -103,8 +110,8 @@ DEFAULT_ROUTES: tuple[RouteSpec, ...] = (
 
 # two short routes for the tests and a first try of a policy (8 s: not a benchmark)
 SMOKE_ROUTES: tuple[RouteSpec, ...] = (
-    _route(45, 8, seed=1001),  # 48 m of free driving
-    _route(56, 8, TS, seed=1001),  # 67 m, through a signalised junction 47 m after its start
+    _route(26, 8, seed=1001),  # 87 m of free driving
+    _route(45, 8, TS, seed=1001),  # 54 m, through a signalised junction 35 m after its start
 )
 
 ROUTE_SETS: dict[str, tuple[RouteSpec, ...]] = {"default": DEFAULT_ROUTES, "smoke": SMOKE_ROUTES}

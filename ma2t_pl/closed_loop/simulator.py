@@ -192,7 +192,11 @@ def route_from_setup(spec: RouteSpec, setup: SceneSetup) -> Route:
         if s is not None and s0 < s <= s0 + length:
             starts.append(s - s0)
     first_junction = min(starts) if starts else None
-    lane = next(k for k, lane in enumerate(layout.forward_lanes) if lane is path)
+    # the lane the route starts in (its path may pull out of it: datamodules.maneuvers)
+    start = points[0]
+    lane = int(
+        np.argmin([np.linalg.norm(f.points - start, axis=1).min() for f in layout.forward_lanes])
+    )
     abilities = route_abilities(setup, s0, length, tags)
     return Route(
         spec=spec,

@@ -13,7 +13,7 @@ from ma2t_pl.closed_loop.scoring import results_from_json
 
 def test_the_cli_runs_the_expert_and_cv_and_writes_the_same_json_twice(tmp_path: Path, capsys):
     args = ["closed-loop", "--policy", "expert", "cv", "--routes", "smoke", "--no-progress"]
-    document = main([*args, "--workers", "2", "--out", str(tmp_path / "a"), "--gif", "10010045"])
+    document = main([*args, "--workers", "2", "--out", str(tmp_path / "a"), "--gif", "10010026"])
     assert set(document["rows"]) == {"expert", "cv"}
     expert = document["rows"]["expert"]["summary"]
     assert expert["driving_score"] == 100.0 and expert["success_rate"] == 1.0
@@ -23,14 +23,14 @@ def test_the_cli_runs_the_expert_and_cv_and_writes_the_same_json_twice(tmp_path:
                    "Emergency Brake", "Give Way", "Traffic Sign", "Mean"):  # fmt: skip
         assert column in header
     assert "| expert | 100.00 | 100.00 | no routes | no routes |" in table
-    assert (tmp_path / "a" / "expert_10010045.gif").stat().st_size > 1000
-    assert (tmp_path / "a" / "cv_10010045.gif").is_file()
+    assert (tmp_path / "a" / "expert_10010026.gif").stat().st_size > 1000
+    assert (tmp_path / "a" / "cv_10010026.gif").is_file()
     # again, one worker: byte for byte the same results
     main([*args, "--workers", "1", "--out", str(tmp_path / "b")])
     first = (tmp_path / "a" / "results.json").read_text()
     assert first == (tmp_path / "b" / "results.json").read_text()
     saved = json.loads(first)
-    assert [r["route_id"] for r in saved["routes"]] == ["10010045", "10010056"]
+    assert [r["route_id"] for r in saved["routes"]] == ["10010026", "10010045"]
     assert "wall_s" in json.loads((tmp_path / "a" / "timing.json").read_text())
     rows = results_from_json((tmp_path / "a" / "rows" / "cv.json").read_text())
     assert [r.to_dict() for r in rows] == saved["rows"]["cv"]["results"]
@@ -81,7 +81,7 @@ def test_a_checkpoint_and_the_blind_planner_drive_a_route(tmp_path: Path):
     save_blind_planner(planner, tmp_path / "blind.pt", steps=1)
     threads = torch.get_num_threads()
     args = ["closed-loop", "--ckpt", str(ckpt), "--config", str(config), "--policy", "blind"]
-    args += ["--blind-planner", str(tmp_path / "blind.pt"), "--routes", "10010045"]
+    args += ["--blind-planner", str(tmp_path / "blind.pt"), "--routes", "10010026"]
     one = main([*args, "--workers", "1", "--no-progress", "--out", str(tmp_path / "one")])
     assert torch.get_num_threads() == threads  # the caller's thread count is left as it was
     assert set(one["rows"]) == {"blind", "tiny"}

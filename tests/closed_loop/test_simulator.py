@@ -11,7 +11,7 @@ import torch
 
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, Simulation
 from datamodules.roads import PATH_EXTENSION, resample
-from datamodules.spec import CAMERA_NAMES, DEFAULT_IMAGE_SIZE, PLAN_STEPS
+from datamodules.spec import ABILITIES, CAMERA_NAMES, DEFAULT_IMAGE_SIZE, PLAN_STEPS
 from datamodules.traffic_control import TRAFFIC_LIGHT, SignalPlan, line_crossing
 from ma2t_pl.closed_loop.frames import world_to_lidar
 from ma2t_pl.closed_loop.policies import (
@@ -31,7 +31,7 @@ from ma2t_pl.closed_loop.simulator import (
     route_from_setup,
 )
 
-RED_ROUTE = SMOKE_ROUTES[1]  # crosses a signalised junction's stop line 47 m after its start
+RED_ROUTE = SMOKE_ROUTES[1]  # crosses a signalised junction's stop line 35 m after its start
 
 
 class LanePolicy(Policy):
@@ -227,8 +227,8 @@ def test_the_default_routes_abilities_are_the_worlds():
             assert route.first_junction_m is not None, spec.route_id
         assert 20.0 <= spec.duration_s <= 60.0
         assert spec.seed != 0
-    for ability in ("emergency_brake", "traffic_signs"):
-        assert sum(ability in r.abilities for r in DEFAULT_ROUTES) >= 8
+    for ability in ABILITIES:
+        assert sum(ability in r.abilities for r in DEFAULT_ROUTES) >= 8, ability
 
 
 @pytest.mark.slow
