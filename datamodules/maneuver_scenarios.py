@@ -266,15 +266,7 @@ def _parking_exit(sp: Any, layout: Layout, ego: Actor, cruise: float) -> Manoeuv
     s = ego.s - float(rng.uniform(8.0, 20.0))
     for _ in range(int(rng.integers(2, 5))):  # the flow it waits for
         speed = cruise * float(rng.uniform(0.8, 1.05))
-        sp.add(
-            "vehicle.car",
-            VEHICLE,
-            path=lane,
-            s=s,
-            speed=speed,
-            desired_speed=speed,
-            rank=float(rng.uniform(0.01, 1.0)),
-        )
+        sp.vehicle("vehicle.car", lane, s, speed, speed)
         s -= float(rng.uniform(12.0, 45.0))
     ego.path, ego.speed = path, 0.0
     front = ego.size[1] / 2
@@ -319,15 +311,7 @@ def _unprotected_left(
             s = PATH_EXTENSION - float(rng.uniform(0.0, 30.0))
             while s < PATH_EXTENSION + ONCOMING_ARM - 20.0:
                 speed = float(rng.uniform(*ONCOMING_SPEED))
-                sp.add(
-                    "vehicle.car",
-                    VEHICLE,
-                    path=oncoming,
-                    s=s,
-                    speed=speed,
-                    desired_speed=speed,
-                    rank=float(rng.uniform(0.01, 1.0)),
-                )
+                sp.vehicle("vehicle.car", oncoming, s, speed, speed)
                 s += float(rng.uniform(14.0, 40.0))
         inside = np.flatnonzero(path.piece == control.junction) * PATH_STEP
         zone = (float(inside.min()), float(inside.max()))

@@ -86,6 +86,28 @@ class _Spawner:
         self.actors.append(actor)
         return actor
 
+    def vehicle(
+        self,
+        category: str,
+        path: Path,
+        s: float,
+        speed: float,
+        desired_speed: float,
+        events: list[tuple[float, float, float]] | None = None,
+        rank: float | None = None,
+    ) -> Actor:
+        """A moving vehicle on ``path``; its crossing ``rank`` random unless given."""
+        return self.add(
+            category,
+            VEHICLE,
+            path=path,
+            s=s,
+            speed=speed,
+            desired_speed=desired_speed,
+            rank=float(self.rng.uniform(0.01, 1.0)) if rank is None else rank,
+            events=events or [],
+        )
+
     def brake_events(self, duration: float, p: float) -> list[tuple[float, float, float]]:
         """Maybe one stop or strong slow-down, at a random time in the scene."""
         if self.rng.random() > p:
@@ -105,16 +127,9 @@ def _populate(sp: _Spawner, lay: Layout, ego: Actor, cruise: float, duration: fl
 
     def vehicle(path: Path, s: float, v0: float, events_p: float) -> None:
         speed = v0 * float(rng.uniform(0.6, 1.0))
-        sp.add(
-            _moving_vehicle_category(rng),
-            VEHICLE,
-            path=path,
-            s=s,
-            speed=speed,
-            desired_speed=v0,
-            rank=float(rng.uniform(0.01, 1.0)),
-            events=sp.brake_events(duration, events_p),
-        )
+        category = _moving_vehicle_category(rng)
+        rank = float(rng.uniform(0.01, 1.0))  # drawn before the events: scenes stay the same
+        sp.vehicle(category, path, s, speed, v0, sp.brake_events(duration, events_p), rank)
 
     # ego lane: up to two leads (often braking) and a follower
     ahead = ego.s
