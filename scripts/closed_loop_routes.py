@@ -16,6 +16,7 @@ expert's closed-loop score does not pick routes.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 from collections import Counter
 
 from datamodules.spec import ABILITIES
@@ -25,18 +26,23 @@ from ma2t_pl.closed_loop.simulator import build_route
 DURATIONS = (20.0, 25.0, 30.0, 35.0, 40.0)
 
 
-def candidates(seed: int):
-    index = 0
-    while True:
-        duration = DURATIONS[index % len(DURATIONS)]
-        spec = RouteSpec(route_id(seed, index), seed, index, duration, ())
-        try:
-            route = build_route(spec)
-        except ValueError as err:
-            yield index, duration, None, str(err)
-        else:
-            yield index, duration, route, ""
-        index += 1
+def candidate(seed_index: tuple[int, int]):
+    """Scene ``index`` of world ``seed`` as a route, or why it makes none."""
+    seed, index = seed_index
+    duration = DURATIONS[index % len(DURATIONS)]
+    spec = RouteSpec(route_id(seed, index), seed, index, duration, ())
+    try:
+        route = build_route(spec)
+    except ValueError as err:
+        return index, duration, None, str(err)
+    summary = (route.abilities, route.length_m, route.setup.scenarios, route.expert_tags)
+    return index, duration, summary, ""
+
+
+def candidates(seed: int, workers: int, limit: int):
+    """Every scene of ``seed`` in index order, built ``workers`` at a time."""
+    with multiprocessing.Pool(workers) as pool:
+        yield from pool.imap(candidate, ((seed, i) for i in range(limit)), chunksize=1)
 
 
 def main() -> None:
@@ -45,28 +51,31 @@ def main() -> None:
     parser.add_argument("--routes", type=int, default=40)
     parser.add_argument("--per-ability", type=int, default=8)
     parser.add_argument("--max-index", type=int, default=400)
+    parser.add_argument("--workers", type=int, default=2)
     ns = parser.parse_args()
     chosen, counts = [], Counter()
-    for index, duration, route, why in candidates(ns.seed):
-        if index >= ns.max_index:
-            raise SystemExit(f"not enough routes below index {ns.max_index}: {counts}")
+    for index, duration, route, why in candidates(ns.seed, ns.workers, ns.max_index):
         missing = [a for a in ABILITIES if counts[a] < ns.per_ability]
         if len(chosen) >= ns.routes and not missing:
             break
         if route is None:
-            print(f"# skip {index}: {why}")
+            print(f"# skip {index}: {why}", flush=True)
             continue
-        if len(chosen) >= ns.routes and not set(missing) & set(route.abilities):
+        abilities = route[0]
+        if len(chosen) >= ns.routes and not set(missing) & set(abilities):
             continue
         chosen.append((index, duration, route))
-        counts.update(route.abilities)
+        counts.update(abilities)
+    missing = [a for a in ABILITIES if counts[a] < ns.per_ability]
+    if len(chosen) < ns.routes or missing:
+        raise SystemExit(f"not enough routes below index {ns.max_index}: {dict(counts)}")
     print("DEFAULT_ROUTES: tuple[RouteSpec, ...] = (")
-    for index, duration, route in chosen:
-        args = ", ".join([str(index), f"{duration:g}", *(SHORT_NAMES[a] for a in route.abilities)])
+    for index, duration, (abilities, length, scenarios, tags) in chosen:
+        args = ", ".join([str(index), f"{duration:g}", *(SHORT_NAMES[a] for a in abilities)])
         print(
-            f"    _route({args}),  # {route.length_m:.0f} m; "
-            f"{', '.join(route.setup.scenarios) or 'no scenario'}; "
-            f"expert bound by {', '.join(route.expert_tags) or 'nothing'}"
+            f"    _route({args}),  # {length:.0f} m; "
+            f"{', '.join(scenarios) or 'no scenario'}; "
+            f"expert bound by {', '.join(tags) or 'nothing'}"
         )
     print(")")
     total = sum(d for _, d, _ in chosen)

@@ -7,8 +7,9 @@ expert drives in ``duration_s`` seconds from the scene's start
 tests: ``traffic_signs`` when it crosses a stop line (a traffic light or a stop sign),
 ``emergency_brake`` when the world's expert had to brake on it for a red-light runner, a
 pedestrian, a crossing vehicle or a braking lead (``datamodules.scenarios.ABILITY_OF_TAG``).
-The world has no merging, overtaking or give-way scenario yet (docs/scenarios.md), so no route
-tests those three: their columns read "no routes".
+``overtaking``, ``merging`` and ``give_way`` when the expert pulled out round an obstacle, out
+of a parking place or waited for oncoming traffic at a left turn (``static_obstacle``,
+``merge_gap``, ``oncoming_traffic``).
 
 ``DEFAULT_ROUTES`` are on world seed 1000, which no training split uses (the training data is
 seed 0), picked by ``python scripts/closed_loop_routes.py`` (its docstring: the rule); a test
@@ -64,48 +65,57 @@ SHORT_NAMES = {
 
 # fmt: off
 DEFAULT_ROUTES: tuple[RouteSpec, ...] = (
-    _route(3, 35, TS),  # 341 m; signalised_junction; expert bound by green_light, red_light, yellow_light
-    _route(6, 25, TS),  # 89 m; signalised_junction, stop_sign_junction; expert bound by green_light, red_light, stop_sign
-    _route(7, 30, TS),  # 94 m; signalised_junction, stop_sign_junction; expert bound by green_light, red_light, stop_sign, yellow_light
-    _route(8, 35, EB, TS),  # 88 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by green_light, lead_braking, lead_vehicle, red_light
-    _route(10, 20, EB, TS),  # 45 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
-    _route(11, 25, EB, TS),  # 83 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, pedestrian, red_light, yellow_light
-    _route(12, 30, EB, TS),  # 87 m; signalised_junction; expert bound by green_light, lead_vehicle, pedestrian, red_light, yellow_light
-    _route(17, 30, EB, TS),  # 119 m; signalised_junction, stop_sign_junction; expert bound by green_light, pedestrian, red_light, stop_sign
-    _route(22, 30, EB, TS),  # 139 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, red_light, stop_sign
-    _route(25, 20, EB),  # 41 m; signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
-    _route(27, 30, EB, TS),  # 194 m; signalised_junction, red_light_runner; expert bound by lead_braking, lead_vehicle
-    _route(29, 40, EB, TS),  # 181 m; signalised_junction, stop_sign_junction; expert bound by green_light, pedestrian, red_light, yellow_light
-    _route(31, 25, TS),  # 231 m; signalised_junction; expert bound by green_light, red_light
-    _route(32, 30, EB, TS),  # 54 m; signalised_junction, lead_hard_brake; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, red_light, yellow_light
-    _route(34, 40, TS),  # 188 m; signalised_junction, stop_sign_junction; expert bound by green_light, red_light, stop_sign, yellow_light
-    _route(35, 20, EB, TS),  # 46 m; signalised_junction, red_light_runner, lead_hard_brake; expert bound by green_light, lead_vehicle, pedestrian, red_light, red_light_runner
-    _route(38, 35, EB, TS),  # 255 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, green_light, lead_vehicle, pedestrian, red_light
-    _route(40, 20, EB),  # 102 m; signalised_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, pedestrian
-    _route(47, 30, EB),  # 116 m; signalised_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle
-    _route(49, 40, EB, TS),  # 244 m; signalised_junction, red_light_runner, pedestrian_behind_parked, lead_hard_brake; expert bound by green_light, lead_braking, lead_vehicle, red_light
-    _route(50, 20, EB, TS),  # 26 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light, stop_sign
-    _route(52, 30, EB, TS),  # 62 m; signalised_junction, stop_sign_junction, red_light_runner, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_vehicle, pedestrian, stop_sign
-    _route(54, 40, EB, TS),  # 108 m; signalised_junction, red_light_runner, lead_hard_brake; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, red_light, yellow_light
-    _route(55, 20, EB, TS),  # 82 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle
-    _route(68, 35, TS),  # 181 m; signalised_junction; expert bound by green_light, red_light
-    _route(71, 25, EB),  # 121 m; signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian
-    _route(72, 30, EB, TS),  # 98 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked; expert bound by green_light, pedestrian, red_light, stop_sign, yellow_light
-    _route(81, 25, EB),  # 82 m; signalised_junction, red_light_runner, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian
-    _route(82, 30, EB, TS),  # 69 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
-    _route(85, 20, EB),  # 99 m; pedestrian_behind_parked; expert bound by pedestrian, stop_sign
-    _route(86, 25, TS),  # 101 m; signalised_junction, stop_sign_junction; expert bound by green_light, red_light, yellow_light
-    _route(91, 25, EB),  # 117 m; stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
-    _route(92, 30, EB, TS),  # 99 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_vehicle, pedestrian
-    _route(96, 25, EB, TS),  # 107 m; signalised_junction, red_light_runner, pedestrian_behind_parked; expert bound by lead_vehicle, pedestrian, red_light
-    _route(103, 35, EB, TS),  # 112 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by pedestrian, red_light, stop_sign, yellow_light
-    _route(105, 20, EB, TS),  # 60 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, green_light, lead_vehicle, pedestrian, red_light, stop_sign
-    _route(108, 35, EB, TS),  # 98 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light, stop_sign
-    _route(109, 40, EB, TS),  # 108 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by green_light, lead_braking, lead_vehicle, red_light, stop_sign, yellow_light
-    _route(113, 35, EB, TS),  # 126 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, green_light, lead_vehicle, red_light, stop_sign
-    _route(114, 40, EB, TS),  # 298 m; signalised_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light
+    _route(0, 20, OT),  # 123 m; construction_zone, stop_sign_junction; expert bound by static_obstacle, stop_sign
+    _route(1, 25, EB),  # 114 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle
+    _route(2, 30, EB, TS),  # 112 m; signalised_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light
+    _route(5, 20, EB),  # 120 m; signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
+    _route(12, 30, EB, TS),  # 192 m; signalised_junction, red_light_runner, lead_hard_brake; expert bound by lead_braking, lead_vehicle
+    _route(16, 25, OT, EB),  # 155 m; broken_down_vehicle, signalised_junction; expert bound by green_light, pedestrian, static_obstacle, stop_sign
+    _route(25, 20, OT),  # 54 m; construction_zone, unprotected_left_turn, signalised_junction; expert bound by green_light, lead_vehicle, static_obstacle
+    _route(28, 35, OT),  # 129 m; broken_down_vehicle, signalised_junction, stop_sign_junction; expert bound by static_obstacle, stop_sign
+    _route(30, 20, EB),  # 52 m; unprotected_left_turn, signalised_junction, red_light_runner; expert bound by crossing_vehicle, lead_braking, lead_vehicle
+    _route(33, 35, EB),  # 68 m; unprotected_left_turn, signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, red_light, stop_sign
+    _route(38, 35, EB, TS),  # 92 m; unprotected_left_turn, signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle
+    _route(40, 20, MG),  # 57 m; parking_exit, lead_hard_brake; expert bound by lead_vehicle, merge_gap, stop_sign
+    _route(42, 30, MG, EB, TS),  # 58 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
+    _route(44, 40, OT, TS),  # 201 m; construction_zone, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by static_obstacle, stop_sign
+    _route(54, 40, OT, TS),  # 154 m; broken_down_vehicle, unprotected_left_turn, signalised_junction, red_light_runner; expert bound by green_light, red_light, static_obstacle, yellow_light
+    _route(57, 30, TS),  # 127 m; unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by green_light, stop_sign
+    _route(65, 20, EB),  # 102 m; unprotected_left_turn, signalised_junction; expert bound by lead_vehicle, pedestrian
+    _route(71, 25, OT),  # 141 m; broken_down_vehicle; expert bound by static_obstacle
+    _route(73, 35, TS),  # 30 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by stop_sign, yellow_light
+    _route(75, 20, EB, TS),  # 61 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, pedestrian, red_light
+    _route(78, 35, OT, TS),  # 126 m; broken_down_vehicle, signalised_junction; expert bound by green_light, red_light, static_obstacle, yellow_light
+    _route(79, 40, OT, GW, TS),  # 215 m; broken_down_vehicle, unprotected_left_turn, signalised_junction; expert bound by green_light, lead_vehicle, oncoming_traffic, red_light, static_obstacle, yellow_light
+    _route(89, 40, MG, EB, TS),  # 70 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by green_light, lead_braking, lead_vehicle, merge_gap, pedestrian, red_light, stop_sign, yellow_light
+    _route(91, 25, EB, TS),  # 113 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle
+    _route(92, 30, OT),  # 74 m; construction_zone, signalised_junction, stop_sign_junction; expert bound by red_light, static_obstacle
+    _route(93, 35, OT, TS),  # 231 m; construction_zone, signalised_junction, stop_sign_junction; expert bound by green_light, lead_vehicle, red_light, static_obstacle, stop_sign
+    _route(98, 35, EB, TS),  # 123 m; signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian
+    _route(103, 35, EB, TS),  # 89 m; signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by crossing_vehicle, lead_vehicle, pedestrian, red_light, stop_sign
+    _route(107, 30, EB, TS),  # 100 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light
+    _route(110, 20, EB),  # 39 m; signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle
+    _route(113, 35, EB, GW, TS),  # 134 m; unprotected_left_turn, signalised_junction; expert bound by crossing_vehicle, green_light, oncoming_traffic, pedestrian, red_light, yellow_light
+    _route(114, 40, OT, EB, TS),  # 166 m; broken_down_vehicle, unprotected_left_turn, signalised_junction; expert bound by green_light, pedestrian, red_light, static_obstacle
+    _route(118, 35, OT),  # 113 m; broken_down_vehicle; expert bound by red_light, static_obstacle
+    _route(119, 40, MG, EB),  # 23 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
+    _route(123, 35, EB, TS),  # 127 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian, stop_sign
+    _route(125, 20, EB),  # 53 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian
+    _route(126, 25, OT),  # 134 m; broken_down_vehicle, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by static_obstacle, stop_sign
+    _route(130, 20, EB, GW, TS),  # 30 m; unprotected_left_turn, signalised_junction; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, oncoming_traffic, pedestrian, red_light, yellow_light
+    _route(134, 40, OT, TS),  # 204 m; construction_zone, signalised_junction, stop_sign_junction; expert bound by green_light, red_light, static_obstacle, stop_sign, yellow_light
+    _route(135, 20, OT),  # 75 m; construction_zone, stop_sign_junction; expert bound by static_obstacle, stop_sign
+    _route(173, 35, MG, EB),  # 23 m; parking_exit, unprotected_left_turn, signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
+    _route(176, 25, EB, GW, TS),  # 108 m; unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, green_light, oncoming_traffic, pedestrian, red_light
+    _route(182, 30, EB, GW, TS),  # 30 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, green_light, oncoming_traffic, red_light, stop_sign
+    _route(185, 20, MG, EB),  # 49 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
+    _route(196, 25, EB, GW, TS),  # 63 m; unprotected_left_turn, signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by green_light, oncoming_traffic, red_light, red_light_runner, yellow_light
+    _route(198, 35, GW, TS),  # 65 m; unprotected_left_turn, signalised_junction; expert bound by green_light, oncoming_traffic, red_light, yellow_light
+    _route(201, 25, OT, EB, GW),  # 101 m; construction_zone, unprotected_left_turn, signalised_junction; expert bound by crossing_vehicle, green_light, oncoming_traffic, red_light, static_obstacle
+    _route(211, 25, MG),  # 39 m; parking_exit, signalised_junction, lead_hard_brake; expert bound by lead_vehicle, merge_gap, red_light
+    _route(329, 40, MG, EB, TS),  # 46 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle, merge_gap, stop_sign
 )
-# 40 routes, 1175 s of expert driving, abilities {'traffic_signs': 33, 'emergency_brake': 33}
+# 49 routes, 1450 s of expert driving, abilities {'overtaking': 17, 'emergency_brake': 30, 'traffic_signs': 27, 'merging': 8, 'give_way': 8}
 # fmt: on
 
 # two short routes for the tests and a first try of a policy (8 s: not a benchmark)
