@@ -35,9 +35,11 @@ almost uniform, which matches the paper's weight figure (0.98 to 1.02), not its 
 Guards: ``std(R) = 0`` gives ``gamma = 1`` (weights move towards 1); ``(R - mean) / std`` is at
 most ``sqrt(N - 1)`` in size so ``exp`` cannot overflow; non-finite losses are left out of the
 window sums and counted in ``nonfinite``; a ratio whose numerator or denominator is missing, zero
-or non-finite is 1. Under DDP the window sums and counts are summed over ranks at every update
-(the same collective on every rank, at the same global step), so every rank holds the same
-weights. State is plain Python (floats, ints, lists, dicts) for ``torch.load(weights_only=True)``.
+or non-finite is 1. Under DDP each batch's sums, counts and non-finite flags are summed over
+ranks as the batch is observed (one small all-reduce per training batch, the same on every
+rank), so every rank holds the same state at every step, open window included: the checkpoint,
+which rank 0 writes, resumes every rank exactly. State is plain Python (floats, ints, lists,
+dicts) for ``torch.load(weights_only=True)``.
 """
 
 from __future__ import annotations
@@ -198,9 +200,7 @@ class DWAA(pl.Callback):
             raise RuntimeError("DWAA.observe before DWAA.start: the module names are not known")
         if module_losses is None:
             self.skipped_batches += 1
-            batch_sums, batch_counts = {}, {}
-        else:
-            batch_sums, batch_counts = self._finite(module_losses)
+        batch_sums, batch_counts = self._finite(module_losses, reduce)
         if self.rule == "paper":
             for name, value in batch_sums.items():
                 self.sums[name] += value
@@ -209,7 +209,7 @@ class DWAA(pl.Callback):
             return False
         self.last_step = global_step
         if self.rule == "paper":
-            means = self._means(self.sums, self.counts, reduce)
+            means = self._means(self.sums, self.counts)
             self._reset_window()
             self.history = (self.history + [means])[-2:]
             if len(self.history) < 2:
@@ -218,7 +218,7 @@ class DWAA(pl.Callback):
             ratios = {j: safe_ratio(newer[j], older[j]) for j in self.weights}
             self.weights = dwaa_update(self.weights, ratios, self.r)
         else:
-            snapshot = self._means(batch_sums, batch_counts, reduce)
+            snapshot = self._means(batch_sums, batch_counts)
             ready = len(self.history) == 2
             if ready:
                 past2, past1 = self.history
@@ -233,10 +233,14 @@ class DWAA(pl.Callback):
         self.updates += 1
         return True
 
-    def _finite(self, losses: Mapping[str, Tensor | float]) -> tuple[dict, dict]:
-        sums: dict[str, float] = {}
-        counts: dict[str, int] = {}
-        for name in self.weights:
+    def _finite(
+        self, losses: Mapping[str, Tensor | float] | None, reduce: Reduce | None
+    ) -> tuple[dict[str, float], dict[str, int]]:
+        """One batch's finite-loss sums and counts per module, summed over ranks by ``reduce``
+        (a skipped batch adds zeros, so every rank joins the same collective)."""
+        names = list(self.weights)
+        values = [0.0] * (3 * len(names))  # sums, finite counts, non-finite counts
+        for i, name in enumerate(names if losses is not None else ()):
             if name not in losses:
                 raise KeyError(
                     f"DWAA: training_step's module_losses has no {name!r}; "
@@ -244,23 +248,21 @@ class DWAA(pl.Callback):
                 )
             value = float(losses[name])
             finite = math.isfinite(value)
-            sums[name] = value if finite else 0.0
-            counts[name] = int(finite)
-            if not finite:
-                self.nonfinite[name] += 1
-        return sums, counts
-
-    def _means(
-        self, sums: Mapping[str, float], counts: Mapping[str, int], reduce: Reduce | None
-    ) -> dict[str, float]:
-        names = list(self.weights)
-        values = [sums.get(j, 0.0) for j in names] + [float(counts.get(j, 0)) for j in names]
+            values[i] = value if finite else 0.0
+            values[len(names) + i] = float(finite)
+            values[2 * len(names) + i] = float(not finite)
         if reduce is not None:
             values = reduce(torch.tensor(values, dtype=torch.float64)).tolist()
         n = len(names)
-        return {
-            j: values[i] / values[n + i] if values[n + i] else math.nan for i, j in enumerate(names)
-        }
+        for i, name in enumerate(names):
+            self.nonfinite[name] += int(values[2 * n + i])
+        sums = {name: values[i] for i, name in enumerate(names)}
+        counts = {name: int(values[n + i]) for i, name in enumerate(names)}
+        return sums, counts
+
+    @staticmethod
+    def _means(sums: Mapping[str, float], counts: Mapping[str, int]) -> dict[str, float]:
+        return {j: sums[j] / counts[j] if counts[j] else math.nan for j in sums}
 
     def _reset_window(self) -> None:
         self.sums = {name: 0.0 for name in self.weights}

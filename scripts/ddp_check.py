@@ -88,7 +88,7 @@ class CrossRankCheck(pl.Callback):
         dwaa = [c for c in trainer.callbacks if isinstance(c, DWAA)]
         mine = {
             "params": _flat_params(pl_module),
-            "dwaa": _synced_dwaa_state(dwaa[0]) if dwaa else None,
+            "dwaa": dwaa[0].state_dict() if dwaa else None,
             "loss_weights": dict(pl_module.loss_weights),
             "global_step": trainer.global_step,
             "tokens": sorted(self.tokens),
@@ -116,13 +116,6 @@ class CrossRankCheck(pl.Callback):
         failed = [k for k, v in report.items() if v is False]
         if failed:
             raise RuntimeError(f"ddp_check rank {trainer.global_rank}: {failed} ({report})")
-
-
-def _synced_dwaa_state(dwaa: DWAA) -> dict[str, Any]:
-    """The DWAA state all ranks share: the open window's sums and counts are rank-local until
-    the window closes (then summed over ranks), so they are left out."""
-    local = ("sums", "counts", "nonfinite")
-    return {k: v for k, v in dwaa.state_dict().items() if k not in local}
 
 
 def _flat_params(pl_module: pl.LightningModule) -> torch.Tensor:
