@@ -7,6 +7,7 @@ prefix. Nothing in it is a pickled object, so it loads without executing code.
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -22,17 +23,30 @@ def class_path(obj: object) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Read a checkpoint file with ``weights_only=True``; errors name the file."""
+def load_checkpoint(
+    path: Path, map_location: Any = "cpu", weights_only: bool | None = True
+) -> dict[str, Any]:
+    """Read a checkpoint file (``weights_only=True`` unless told otherwise); errors name the file
+    and say whether it is unreadable (truncated, not a checkpoint) or holds pickled objects."""
 
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several types for corrupt or unsafe files
+        return torch.load(path, map_location=map_location, weights_only=weights_only)
+    except pickle.UnpicklingError as err:
+        if "Weights only load failed" not in str(err):
+            raise ValueError(f"checkpoint {path} cannot be read: {_unreadable(err)}") from err
         raise ValueError(
-            f"checkpoint {path} cannot be loaded with weights_only=True ({err})"
+            f"checkpoint {path} holds pickled objects, which weights_only=True does not load "
+            f"(a checkpoint of another program?): {str(err).splitlines()[0]}"
         ) from err
+    except Exception as err:  # torch raises several types for a truncated or foreign file
+        raise ValueError(f"checkpoint {path} cannot be read: {_unreadable(err)}") from err
+
+
+def _unreadable(err: Exception) -> str:
+    first = str(err).split(". ")[0].splitlines()[0] if str(err) else ""
+    return f"truncated, corrupt or not a PyTorch checkpoint ({type(err).__name__}: {first})"
 
 
 def load_model_weights(model: nn.Module, path: Path) -> None:

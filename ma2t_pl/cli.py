@@ -71,6 +71,20 @@ def cli_class() -> type[LightningCLI]:
             # Lightning's warning about args beside sys.argv would print on every command.
             self.config = parser.parse_args(args)
 
+        def _parse_ckpt_path(self) -> None:
+            # Lightning reads --ckpt_path here for its hyperparameters; a truncated or foreign
+            # file would end in a deserialiser's traceback, so the failure is diagnosed again by
+            # the project's reader, whose error names the file (the file is read once if sound)
+            try:
+                super()._parse_ckpt_path()
+            except Exception:
+                ckpt = self.config[self.config.subcommand].get("ckpt_path")
+                if isinstance(ckpt, str) and Path(ckpt).is_file():
+                    from ma2t_pl.checkpoints import load_checkpoint
+
+                    load_checkpoint(Path(ckpt))
+                raise
+
         def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
             kwargs = super()._prepare_subcommand_kwargs(subcommand)
             if "weights_only" in kwargs and kwargs["weights_only"] is None:
@@ -341,11 +355,15 @@ def user_error(err: BaseException) -> BaseException | None:
     hooks as they are, but jsonargparse wraps those of the classes it instantiates (``raise ...
     from err``), so the ``__cause__`` chain is searched and its first such error returned.
     """
+    # a checkpoint that cannot be written (disk full) is the user's to fix too; its module loads
+    # Lightning, so it is looked up only where it was imported (else none was raised)
+    io = sys.modules.get("ma2t_pl.checkpoint_io")
+    types = (*USER_ERROR_TYPES, io.CheckpointWriteError) if io else USER_ERROR_TYPES
     seen: set[int] = set()
     current: BaseException | None = err
     while current is not None and id(current) not in seen:
         seen.add(id(current))
-        if isinstance(current, USER_ERROR_TYPES) and _raised_by_project(current):
+        if isinstance(current, types) and _raised_by_project(current):
             return current
         current = current.__cause__
     return None

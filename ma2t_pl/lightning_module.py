@@ -21,6 +21,7 @@ import torch
 from lightning.pytorch import LightningModule
 from torch import Tensor
 
+from ma2t_pl import checkpoint_io
 from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
 from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path, load_model_weights
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
@@ -190,6 +191,10 @@ class DrivingModule(LightningModule):
             "optimizer": optimizer,
             "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
         }
+
+    def setup(self, stage: str) -> None:
+        # before Lightning reads or writes any checkpoint: atomic writes, one-line read errors
+        checkpoint_io.install(self.trainer)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint[MODEL_CLASS_KEY] = class_path(self.model)
