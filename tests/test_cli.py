@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from ma2t_pl.cli import main
+from tests.untouched import untouched
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -108,11 +109,13 @@ def test_validate_test_predict_and_print_config(
 def test_finetuning_refuses_a_checkpoint_of_another_architecture(
     vanilla_checkpoints: dict, small_dataroot: Path, tmp_path: Path
 ):
-    with pytest.raises(ValueError, match="UniADMini.*VADMini|VADMini.*UniADMini"):
+    ckpt = vanilla_checkpoints["uniad_mini"]
+    guard = untouched(ckpt, small_dataroot)
+    with guard, pytest.raises(ValueError, match="UniADMini.*VADMini|VADMini.*UniADMini"):
         main(
             [
                 *fit_args("ma2t_vad_mini.yaml", small_dataroot, tmp_path),
-                f"--model.init_checkpoint={vanilla_checkpoints['uniad_mini']}",
+                f"--model.init_checkpoint={ckpt}",
             ]
         )
 
@@ -120,11 +123,13 @@ def test_finetuning_refuses_a_checkpoint_of_another_architecture(
 def test_unknown_injection_point_is_named_at_startup(
     vanilla_checkpoints: dict, small_dataroot: Path, tmp_path: Path
 ):
-    with pytest.raises(ValueError, match="no injection point 'tracks'"):
+    ckpt = vanilla_checkpoints["uniad_mini"]
+    guard = untouched(ckpt, small_dataroot)
+    with guard, pytest.raises(ValueError, match="no injection point 'tracks'"):
         main(
             [
                 *fit_args("pinf_uniad_mini.yaml", small_dataroot, tmp_path),
-                f"--model.init_checkpoint={vanilla_checkpoints['uniad_mini']}",
+                f"--model.init_checkpoint={ckpt}",
                 "--model.adversary.points={'tracks': {'norm': 'linf', 'eps': 0.1}}",
             ]
         )

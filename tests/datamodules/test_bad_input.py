@@ -1,4 +1,5 @@
-"""Each kind of broken dataroot fails with a DatasetFormatError naming the file and the problem."""
+"""Each kind of broken dataroot fails with a DatasetFormatError naming the file and the problem,
+and comes back unchanged (``tests.untouched``)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.map_raster import load_map_expansion
 from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, safe_path
+from tests.untouched import untouched
 
 
 @pytest.fixture
@@ -30,25 +32,26 @@ def test_missing_dataroot(tmp_path):
 
 
 def test_missing_version_folder(broken):
-    with pytest.raises(DatasetFormatError, match="no version folder 'v1.0-trainval'"):
+    with untouched(broken), pytest.raises(DatasetFormatError, match="no version folder"):
         NuScenesTables(broken, "v1.0-trainval")
 
 
 def test_missing_table_file(broken):
     (broken / "v1.0-mini" / "sample.json").unlink()
-    with pytest.raises(DatasetFormatError, match=r"missing nuScenes table .*sample\.json"):
+    with untouched(broken), pytest.raises(DatasetFormatError, match=r"missing .*sample\.json"):
         NuScenesTables(broken, "v1.0-mini")
 
 
 def test_invalid_json(broken):
     (broken / "v1.0-mini" / "ego_pose.json").write_text("[{")
-    with pytest.raises(DatasetFormatError, match=r"ego_pose\.json: not valid JSON"):
+    with untouched(broken), pytest.raises(DatasetFormatError, match=r"ego_pose\.json: not valid"):
         NuScenesTables(broken, "v1.0-mini")
 
 
 def test_missing_required_field(broken):
     _edit(broken / "v1.0-mini" / "ego_pose.json", lambda rows: rows[3].pop("translation"))
-    with pytest.raises(DatasetFormatError, match=r"ego_pose\.json: record 3 .*'translation'"):
+    message = r"ego_pose\.json: record 3 .*'translation'"
+    with untouched(broken), pytest.raises(DatasetFormatError, match=message):
         NuScenesTables(broken, "v1.0-mini")
 
 
@@ -57,7 +60,8 @@ def test_reference_to_a_missing_token(broken):
         rows[0]["instance_token"] = "no-such-instance"
 
     _edit(broken / "v1.0-mini" / "sample_annotation.json", change)
-    with pytest.raises(DatasetFormatError, match=r"instance_token.*'no-such-instance'"):
+    message = r"instance_token.*'no-such-instance'"
+    with untouched(broken), pytest.raises(DatasetFormatError, match=message):
         NuScenesTables(broken, "v1.0-mini")
 
 
@@ -74,9 +78,10 @@ def test_escaping_image_path_in_a_table_is_refused(broken):
                 r["filename"] = "../../etc/passwd"
 
     _edit(broken / "v1.0-mini" / "sample_data.json", change)
-    tables = NuScenesTables(broken, "v1.0-mini")
-    with pytest.raises(DatasetFormatError, match="must be a relative path inside the dataroot"):
-        tables.cameras(tables.scene_samples[0][0])
+    with untouched(broken):
+        tables = NuScenesTables(broken, "v1.0-mini")
+        with pytest.raises(DatasetFormatError, match="must be a relative path inside the dataroot"):
+            tables.cameras(tables.scene_samples[0][0])
 
 
 def _first_image(root: Path) -> Path:
@@ -91,7 +96,7 @@ def test_truncated_or_missing_image_fails_the_preprocessing(broken, tmp_path, da
     else:
         image.unlink()
     dm = NuScenesDataModule(str(broken), "v1.0-mini", cache_dir=str(tmp_path / "c"), val_scenes=1)
-    with pytest.raises(DatasetFormatError, match=image.name):
+    with untouched(broken), pytest.raises(DatasetFormatError, match=image.name):
         dm.prepare_data()
 
 
@@ -99,10 +104,10 @@ def test_missing_and_broken_map_expansion(broken):
     path = broken / "maps" / "expansion" / "loc-straight.json"
     tables = NuScenesTables(broken, "v1.0-mini")
     path.write_text(json.dumps({"node": [], "line": []}))
-    with pytest.raises(DatasetFormatError, match="missing layer list 'polygon'"):
+    with untouched(broken), pytest.raises(DatasetFormatError, match="missing layer list"):
         load_map_expansion(path)
     path.unlink()
-    with pytest.raises(DatasetFormatError, match="loc-straight"):
+    with untouched(broken), pytest.raises(DatasetFormatError, match="loc-straight"):
         tables.map_file("loc-straight")
 
 

@@ -19,6 +19,7 @@ from datamodules import cache
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.nuscenes_reader import DatasetFormatError
 from datamodules.verify import camera_files
+from tests.untouched import untouched
 
 
 def _dm(root: Path, cache_dir: Path) -> NuScenesDataModule:
@@ -119,7 +120,7 @@ def test_a_truncated_image_is_not_hidden_by_the_cache_built_before(root, built):
     cache_dir, folder = built
     _truncate_image(root)
     dm = _dm(root, cache_dir)
-    with pytest.raises(DatasetFormatError, match=_image(root).name):
+    with untouched(root), pytest.raises(DatasetFormatError, match=_image(root).name):
         dm.prepare_data()
     assert cache.read_manifest(dm.cache_folder()) is None  # nothing half-built is taken
     assert cache.read_manifest(folder) is not None  # the intact dataroot's cache is kept

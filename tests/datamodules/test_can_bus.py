@@ -15,6 +15,7 @@ from datamodules.scene_types import CanPose
 from datamodules.spec import BEVGrid
 from datamodules.world import SIM_HZ, generate_scene
 from tests.datamodules.constructed import EGO_X, make_scene
+from tests.untouched import untouched
 
 GRID = BEVGrid()
 
@@ -70,7 +71,7 @@ def test_a_broken_can_bus_file_names_the_file_and_the_message(tmp_path, damage, 
     messages = json.loads(path.read_text())
     damage(messages)
     path.write_text(json.dumps(messages))
-    with pytest.raises(DatasetFormatError, match=re.escape(message)) as err:
+    with untouched(tmp_path), pytest.raises(DatasetFormatError, match=re.escape(message)) as err:
         NuScenesTables(tmp_path, "v1.0-mini").scene_inputs(0)
     assert "scene-0001_pose.json" in str(err.value)
 

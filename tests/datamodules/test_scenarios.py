@@ -18,6 +18,7 @@ from datamodules.scene_types import AgentState, Frame, Prop
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, STOP_RULE_NAMES
 from datamodules.traffic_control import GREEN, RED, STOP_SIGN, YELLOW, SignalPlan
 from datamodules.world import SIM_HZ, build_scene, expert_collisions, generate_scene
+from tests.untouched import untouched
 
 STEPS = 230  # a 40-sample scene plus the 3 s its last keyframe's label looks ahead
 
@@ -226,11 +227,11 @@ def test_a_bad_label_file_is_refused_naming_the_file_and_field(small_dataroot: P
     doc["samples"][1]["ability"] = "parking"
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(doc))
-    with pytest.raises(DatasetFormatError, match=r"bad\.json.*sample 1: ability"):
+    with untouched(bad), pytest.raises(DatasetFormatError, match=r"bad\.json.*sample 1: ability"):
         load_scenario_labels(bad, tokens)
     del doc["samples"][1]["stop_rule"]
     bad.write_text(json.dumps(doc))
-    with pytest.raises(DatasetFormatError, match="missing field"):
+    with untouched(bad), pytest.raises(DatasetFormatError, match="missing field"):
         load_scenario_labels(bad, tokens)
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -11,13 +10,7 @@ import pytest
 
 from datamodules.verify import verify_dataroot
 from ma2t_pl.cli import main
-
-
-def _digest(root: Path) -> str:
-    h = hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
-        h.update(str(path.relative_to(root)).encode() + path.read_bytes())
-    return h.hexdigest()
+from tests.untouched import untouched
 
 
 def _verify(root: Path, capsys, *extra: str) -> tuple[int, list[str]]:
@@ -28,13 +21,12 @@ def _verify(root: Path, capsys, *extra: str) -> tuple[int, list[str]]:
 
 
 def test_a_sound_dataroot_passes_with_one_line(dataroot, capsys):
-    before = _digest(dataroot)
-    code, lines = _verify(dataroot, capsys)
+    with untouched(dataroot):
+        code, lines = _verify(dataroot, capsys)
     assert code == 0
     assert lines == [
         f"{dataroot} (v1.0-mini): OK, 13 tables, 174 referenced files (147 images decoded)"
     ]  # 3 x 8 samples x (6 camera images + 1 lidar file), 3 map PNGs, 3 map expansions
-    assert _digest(dataroot) == before
 
 
 @pytest.mark.parametrize("workers", ["1", "2"])
@@ -43,14 +35,13 @@ def test_two_faults_are_both_reported_with_their_files(dataroot, tmp_path, capsy
     image = sorted((root / "samples" / "CAM_BACK").glob("*.jpg"))[3]
     image.write_bytes(image.read_bytes()[:40])  # a truncated JPEG
     (root / "maps" / "expansion" / "loc-right.json").write_text('{"node": [')  # broken JSON
-    before = _digest(root)
-    code, lines = _verify(root, capsys, f"--workers={workers}")
+    with untouched(root):  # verify changes nothing
+        code, lines = _verify(root, capsys, f"--workers={workers}")
     assert code == 1
     assert len(lines) == 3, lines
     assert f"samples/CAM_BACK/{image.name}: cannot be decoded" in lines[0]
     assert "loc-right.json" in lines[1] and "cannot be read as JSON" in lines[1]
     assert lines[2] == f"2 problem(s) in {root} (v1.0-mini)"
-    assert _digest(root) == before  # verify changes nothing
 
 
 def test_table_problems_are_grouped_and_the_rest_still_checked(dataroot, tmp_path):
@@ -65,7 +56,8 @@ def test_table_problems_are_grouped_and_the_rest_still_checked(dataroot, tmp_pat
     path.write_text(json.dumps(rows))
     missing = root / rows[8]["filename"]
     missing.unlink()
-    report = verify_dataroot(root, "v1.0-mini")
+    with untouched(root):
+        report = verify_dataroot(root, "v1.0-mini")
     text = "\n".join(report.problems)
     assert len(report.problems) == 5, text
     assert "missing nuScenes table" in text and "visibility.json" in text

@@ -12,6 +12,7 @@ from datamodules.generate import generate_dataroot
 from ma2t_pl.cli import main
 from ma2t_pl.evaluation.report import TASK_METRICS
 from tests.conftest import SMALL_IMAGE_SIZE
+from tests.untouched import untouched
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 METRIC_KEYS = {
@@ -184,7 +185,8 @@ def test_input_conditions_run_through_the_cli(checkpoint: Path, three_scenes: Pa
 
 
 def test_camera_shuffle_over_one_val_scene_is_a_clear_error(checkpoint: Path, small_dataroot):
-    with pytest.raises(ValueError, match="camera_shuffle: the evaluated val samples come from"):
+    message = "camera_shuffle: the evaluated val samples come from"
+    with untouched(checkpoint, small_dataroot), pytest.raises(ValueError, match=message):
         main(
             [
                 "evaluate", f"--ckpt={checkpoint}", "--model=uniad_mini",
