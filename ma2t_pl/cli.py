@@ -350,7 +350,8 @@ def _raised_by_project(err: BaseException) -> bool:
 def user_error(err: BaseException) -> BaseException | None:
     """The error of user input in ``err``, or None for a bug (which keeps its traceback).
 
-    The rule: an exception of :data:`USER_ERROR_TYPES` raised on purpose by the project's code
+    The rule: an exception of :data:`USER_ERROR_TYPES` (or a checkpoint that cannot be written,
+    :class:`ma2t_pl.checkpoint_io.CheckpointWriteError`) raised on purpose by the project's code
     (:func:`_raised_by_project`). Lightning re-raises errors of the model's and datamodule's
     hooks as they are, but jsonargparse wraps those of the classes it instantiates (``raise ...
     from err``), so the ``__cause__`` chain is searched and its first such error returned.
@@ -358,12 +359,12 @@ def user_error(err: BaseException) -> BaseException | None:
     # a checkpoint that cannot be written (disk full) is the user's to fix too; its module loads
     # Lightning, so it is looked up only where it was imported (else none was raised)
     io = sys.modules.get("ma2t_pl.checkpoint_io")
-    types = (*USER_ERROR_TYPES, io.CheckpointWriteError) if io else USER_ERROR_TYPES
+    error_types = (*USER_ERROR_TYPES, io.CheckpointWriteError) if io else USER_ERROR_TYPES
     seen: set[int] = set()
     current: BaseException | None = err
     while current is not None and id(current) not in seen:
         seen.add(id(current))
-        if isinstance(current, types) and _raised_by_project(current):
+        if isinstance(current, error_types) and _raised_by_project(current):
             return current
         current = current.__cause__
     return None

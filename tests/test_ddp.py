@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.untouched import untouched
+
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ddp_check.py"
 STEPS = 6
 
@@ -105,10 +107,11 @@ def test_two_process_fit_on_a_one_scene_val_split_stops_with_one_clear_message(
         "--trainer.max_steps=2", f"--trainer.default_root_dir={tmp_path}",
         "--trainer.accelerator=cpu", "--trainer.strategy=ddp", "--trainer.devices=2",
     ]  # fmt: skip
-    done = subprocess.run(
-        cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path,
-        env={**os.environ, "PYTHONPATH": str(SCRIPT.parents[1])},
-    )  # fmt: skip
+    with untouched(small_dataroot):
+        done = subprocess.run(
+            cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path,
+            env={**os.environ, "PYTHONPATH": str(SCRIPT.parents[1])},
+        )  # fmt: skip
     out = done.stdout + done.stderr
     assert done.returncode != 0
     assert "zero length" not in out and "Traceback" not in out, out[-3000:]
