@@ -37,6 +37,7 @@ SUBCOMMANDS = {
     "report": "tables and PNG figures from results.json files and training logs",
     "experiment": "train, evaluate and tabulate one of the paper's experiments (resumable)",
     "closed-loop": "drive routes of the synthetic world, scored as Bench2Drive (table.md, GIF)",
+    "attack": "learn a universal camera perturbation on a surrogate checkpoint (attack uap)",
 }
 DEBUG_ENV = "MA2T_DEBUG"
 # Exception types the project raises, with a message for the user, when it checks its input.
@@ -263,6 +264,12 @@ def closed_loop_main(args: list[str]) -> dict[str, Any]:
     return run(args)
 
 
+def attack_main(args: list[str]) -> Any:
+    from ma2t_pl.evaluation.attack_cli import attack_main as run
+
+    return run(args)
+
+
 COMMANDS = {
     "data": data_main,
     "baselines": baselines_main,
@@ -270,6 +277,7 @@ COMMANDS = {
     "report": report_main,
     "experiment": experiment_main,
     "closed-loop": closed_loop_main,
+    "attack": attack_main,
 }
 
 

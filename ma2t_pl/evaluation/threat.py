@@ -45,6 +45,18 @@ def default_image_eps(norm: NormName, image_shape: tuple[int, ...]) -> float:
     return CIFAR_L1_EPS * ratio
 
 
+def parse_eps(text: str) -> float:
+    """A budget written as a number (``0.0314``, ``3.67``) or a fraction (``8/255``), > 0."""
+    num, slash, den = str(text).partition("/")
+    try:
+        value = float(num) / float(den) if slash else float(num)
+    except (ValueError, ZeroDivisionError):
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"a budget must be a number > 0 or a fraction like 8/255, got {text!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class ImageBudget:
     """The ball an attack's image perturbation stays in (per sample, all cameras together)."""
