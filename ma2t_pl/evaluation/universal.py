@@ -19,7 +19,9 @@ Objectives (:data:`UAP_OBJECTIVES`), both per sample and averaged over the minib
 * ``plan_l2``: the planning error, the L2 of ``plan_traj`` to ``ego_fut_traj`` averaged over
   the valid future steps (:func:`~ma2t_pl.evaluation.objectives.plan_l2_per_sample`);
 * ``collision``: the plan's collision loss against the labelled futures of the other road users
-  (:func:`~ma2t_pl.models.losses.plan_collision_loss`): it pushes the plan into them.
+  (:func:`~ma2t_pl.models.losses.plan_collision_loss`): it pushes the plan into them. It and its
+  gradient are zero unless a waypoint comes within 1 m of a box, so only frames where the plan
+  passes close to someone move the perturbation.
 
 A UAP file (:func:`save_uap`, read by :func:`load_uap` with ``weights_only=True``) holds the
 perturbation, its norm, budget and achieved norm, the surrogate checkpoint's path and SHA-256,

@@ -13,7 +13,12 @@ from datamodules.datamodule import NuScenesDataModule
 from ma2t_pl.cli import main
 from ma2t_pl.evaluation.runner import load_model
 from ma2t_pl.evaluation.threat import ImageBudget, default_image_eps
-from ma2t_pl.evaluation.universal import load_uap, mean_plan_l2, random_perturbation
+from ma2t_pl.evaluation.universal import (
+    load_uap,
+    mean_plan_l2,
+    objective_per_sample,
+    random_perturbation,
+)
 from tests.conftest import SMALL_IMAGE_SIZE
 from tests.tiny_checkpoint import TINY, write_tiny_checkpoint
 
@@ -83,10 +88,23 @@ def test_the_same_seed_writes_the_same_file(surrogate, small_dataroot: Path, tmp
     assert not torch.equal(load_uap(a).delta, load_uap(c).delta)
 
 
-def test_the_collision_objective_learns_within_the_budget(
-    surrogate, small_dataroot: Path, tmp_path: Path
-):
-    path = learn(surrogate, small_dataroot, tmp_path / "col.pt", "--objective", "collision")
-    uap = load_uap(path, SHAPE)
-    assert uap.settings["objective"] == "collision"
-    assert uap.delta.abs().max() <= uap.eps * (1 + 1e-6)
+def test_the_collision_objective_is_each_samples_own_and_rises_inside_a_box():
+    # one road user 2 m wide, 4 m long, standing 6 m ahead; sample 0 plans through it
+    steps = 6
+    batch = {
+        "agent_mask": torch.ones(2, 1, dtype=torch.bool),
+        "agent_fut_traj": torch.tensor([0.0, 6.0]).expand(2, 1, 12, 2).clone(),
+        "agent_fut_yaw": torch.zeros(2, 1, 12),
+        "agent_fut_mask": torch.ones(2, 1, 12),
+        "ego_fut_mask": torch.ones(2, steps),
+        "gt_boxes": torch.tensor([0.0, 6.0, 0.0, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0]).expand(2, 1, 9),
+    }
+    ahead = torch.stack([torch.zeros(steps), torch.linspace(2.0, 12.0, steps)], dim=-1)
+    aside = ahead + torch.tensor([8.0, 0.0])
+    plan = torch.stack([ahead, aside]).requires_grad_(True)
+    value = objective_per_sample("collision", plan, batch)
+    assert value.shape == (2,) and value[0] > 0 and value[1] == 0
+    alone = objective_per_sample("collision", plan[:1], {k: v[:1] for k, v in batch.items()})
+    assert torch.allclose(value[:1], alone)  # no batch-level normaliser couples the samples
+    (grad,) = torch.autograd.grad(value.sum(), plan)
+    assert grad[0].abs().sum() > 0 and grad[1].abs().sum() == 0
