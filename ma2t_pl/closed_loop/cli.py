@@ -3,7 +3,9 @@ policies, score them as Bench2Drive does, write ``results.json``, ``table.md`` a
 
 ``ma2t closed-loop --ckpt runs/vanilla_uniad_mini/checkpoints/last.ckpt --policy expert cv
 --out closed_loop/`` runs every default route (``--routes``) with the model and the two reference
-policies, ``--workers`` routes at a time, and writes one table row per policy. The same command
+policies, ``--workers`` routes at a time, and writes one table row per policy;
+``--attack clean uap:uap.pt`` makes a row per checkpoint and camera attack
+(:mod:`~ma2t_pl.closed_loop.attacks`). The same command
 writes the same ``results.json`` byte for byte (the wall times go to ``timing.json``); each
 row's route results are also written to ``rows/NAME.json`` as soon as the row is done.
 """
@@ -12,10 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from datamodules.spec import CAMERA_NAMES
+from ma2t_pl.closed_loop.attacks import CameraAttackSpec, parse_attack
 from ma2t_pl.closed_loop.routes import ROUTE_SEED, ROUTE_SETS, select_routes
 from ma2t_pl.closed_loop.runner import (
     REFERENCE_POLICIES,
@@ -71,6 +77,15 @@ def closed_loop_parser() -> argparse.ArgumentParser:
         default=["default"],
         help=f"route sets ({', '.join(ROUTE_SETS)}) or route ids (default: default)",
     )
+    p.add_argument(
+        "--attack",
+        nargs="+",
+        default=[],
+        help="camera attacks on the checkpoints, a row each: clean, uap:FILE (ma2t attack uap), "
+        "pgd_linf / pgd_l2 [:eps=EPS][:steps=K] (white box, per keyframe), "
+        "corruption:NAME[:SEVERITY]; the reference rows are never attacked",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the attacks' random draws")
     p.add_argument("--workers", type=_positive, default=2, help="routes run in parallel")
     p.add_argument("--gif", nargs="+", default=[], help="route id(s) to animate for every row")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -125,6 +140,7 @@ def policy_specs(ns: argparse.Namespace, parser: argparse.ArgumentParser) -> lis
         image_size = _image_size(ns.config)
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))
+    attacks = camera_attacks(ns, parser, image_size)  # before the blind planner's fit
     specs: list[PolicySpec] = []
     for kind in dict.fromkeys(ns.policy):  # in the order given, once each
         blind = None
@@ -138,9 +154,10 @@ def policy_specs(ns: argparse.Namespace, parser: argparse.ArgumentParser) -> lis
         for name, ckpt in zip(names, ns.ckpt, strict=True):
             if not ckpt.is_file():
                 parser.error(f"--ckpt {ckpt}: no such checkpoint file")
-            specs.append(
-                PolicySpec("model", name, str(ckpt), class_path, init_args, image_size=image_size)
-            )
+            for attack in attacks or [None]:
+                row = name if attack is None else f"{name} {attack.label}"
+                model = PolicySpec("model", row, str(ckpt), class_path, init_args)
+                specs.append(replace(model, image_size=image_size, attack=attack))
     elif ns.names:
         parser.error("--names names checkpoints; give --ckpt")
     names = [s.name for s in specs]
@@ -149,11 +166,38 @@ def policy_specs(ns: argparse.Namespace, parser: argparse.ArgumentParser) -> lis
     return specs
 
 
+def camera_attacks(
+    ns: argparse.Namespace, parser: argparse.ArgumentParser, image_size: tuple[int, int]
+) -> list[CameraAttackSpec]:
+    """The ``--attack`` values, parsed and resolved for the cameras (a UAP file is read and its
+    shape checked here, so a bad one fails before any route runs)."""
+    shape = (len(CAMERA_NAMES), 3, image_size[1], image_size[0])
+    out = []
+    for text in dict.fromkeys(ns.attack):
+        try:
+            out.append(parse_attack(text, ns.seed).resolve(shape))
+        except (ValueError, FileNotFoundError) as err:
+            message = str(err)
+            parser.error(message if message.startswith("--attack") else f"--attack {text}: {err}")
+    return out
+
+
+def file_stem(name: str) -> str:
+    """A row name as a file name: runs of other characters than letters, digits, ``.``, ``-``
+    and ``_`` become one ``_``."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "row"
+
+
 def closed_loop_main(args: list[str]) -> dict[str, Any]:
     parser = closed_loop_parser()
     ns = parser.parse_args(args)
     if not ns.ckpt and not ns.policy:
         parser.error("give --ckpt CKPT and/or --policy expert|blind|cv")
+    if ns.attack and not ns.ckpt:
+        parser.error(
+            "--attack applies to checkpoints (--ckpt); the reference rows (--policy) are never "
+            "attacked"
+        )
     if ns.blind_planner is not None and "blind" not in ns.policy:
         parser.error("--blind-planner is for --policy blind")
     if ns.blind_planner is not None and not ns.blind_planner.is_file():
@@ -178,11 +222,20 @@ def closed_loop_main(args: list[str]) -> dict[str, Any]:
         timing[spec.name] = round(time.perf_counter() - start, 1)
         # each row's results as soon as they exist (scoring.results_from_json reads them)
         (ns.out / "rows").mkdir(exist_ok=True)
-        (ns.out / "rows" / f"{spec.name}.json").write_text(results_to_json(rows[spec.name]))
+        (ns.out / "rows" / f"{file_stem(spec.name)}.json").write_text(
+            results_to_json(rows[spec.name])
+        )
     meta = {
         "route_seed": sorted({r.seed for r in routes}),
         "route_sets": ns.routes,
-        "policies": {s.name: {"kind": s.kind, "checkpoint": s.checkpoint} for s in specs},
+        "policies": {
+            s.name: {
+                "kind": s.kind,
+                "checkpoint": s.checkpoint,
+                "attack": s.attack.describe() if s.attack is not None else None,
+            }
+            for s in specs
+        },
         "default_route_seed": ROUTE_SEED,
     }
     document = results_document(routes, rows, meta)
@@ -211,4 +264,4 @@ def write_animation(spec: PolicySpec, route_id: str, out: Path) -> Path:
     route = build_route(pick([route_id])[0])
     run = ClosedLoop(route, image_size=spec.image_size).run(spec.build(), record=True)
     title = f"{spec.name} on route {route_id}: RC {run.result.completion:.1f} %"
-    return write_gif(route, run.keyframes, out / f"{spec.name}_{route_id}.gif", title)
+    return write_gif(route, run.keyframes, out / f"{file_stem(spec.name)}_{route_id}.gif", title)

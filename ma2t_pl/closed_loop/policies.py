@@ -13,7 +13,8 @@ right, y forward), 0.5 s apart, the first 0.5 s ahead, as the models' ``plan_tra
 * :class:`BlindPolicy`: the blind planner of :mod:`ma2t_pl.baselines` (an MLP on the ego status
   and the command), fitted as ``ma2t baselines`` fits it, or loaded.
 * :class:`ModelPolicy`: an :class:`~ma2t_pl.injection.EndToEndModel` (a checkpoint), its
-  ``plan_traj``; temporal models get the run's own previous keyframes.
+  ``plan_traj``; temporal models get the run's own previous keyframes; optionally under a
+  camera attack (:mod:`~ma2t_pl.closed_loop.attacks`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from datamodules.spec import KEYFRAME_HZ, PLAN_STEPS
 from ma2t_pl.closed_loop.frames import world_to_lidar
 
 if TYPE_CHECKING:
+    from ma2t_pl.closed_loop.attacks import CameraAttack
     from ma2t_pl.closed_loop.simulator import ClosedLoop, Observation
 
 WAYPOINT_DT = 1.0 / KEYFRAME_HZ
@@ -176,19 +178,59 @@ def model_history(model: Any) -> int:
 
 
 class ModelPolicy(Policy):
-    """A trained end-to-end model: the batch in, ``outputs["plan_traj"][0]`` out."""
+    """A trained end-to-end model: the batch in, ``outputs["plan_traj"][0]`` out.
+
+    With an ``attack`` (:mod:`~ma2t_pl.closed_loop.attacks`) the model sees the attacked camera
+    images at every keyframe, and a temporal model the attacked images of its previous keyframes
+    (what its cameras showed then), not the clean ones the loop keeps.
+    """
 
     needs_images = True
 
-    def __init__(self, model: Any, name: str = "model") -> None:
+    def __init__(self, model: Any, name: str = "model", attack: CameraAttack | None = None) -> None:
         self.model = model.eval()
         self.name = name
         self.history = model_history(model)
+        self.attack = attack
+        self._seen: dict[int, Any] = {}  # keyframe -> the attacked images [1, N, 3, H, W]
+
+    def start(self, loop: ClosedLoop) -> None:
+        self._seen = {}
 
     def plan(self, obs: Observation) -> np.ndarray:
         import torch
 
         batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in obs.batch.items()}
+        if self.attack is not None:
+            batch = self._attacked(batch, obs)
         with torch.no_grad():
             out = self.model(batch)
         return out.outputs["plan_traj"][0].double().cpu().numpy()
+
+    def _attacked(self, batch: dict[str, Any], obs: Observation) -> dict[str, Any]:
+        assert self.attack is not None
+        k = obs.keyframe
+        if self.history:
+            batch["prev_img"] = self._previous(batch["prev_img"], k, None)
+        img = self.attack(self.model, batch, obs)
+        obs.attacked_img = img.numpy()
+        if self.history:
+            self._seen[k] = img
+            batch["prev_img"] = self._previous(batch["prev_img"], k, img)
+            self._seen = {j: v for j, v in self._seen.items() if j == 0 or j >= k - self.history}
+        return {**batch, "img": img}
+
+    def _previous(self, prev: Any, keyframe: int, current: Any) -> Any:
+        """``prev_img`` from the attacked images of the previous keyframes, nearest first; before
+        the run's start the first keyframe repeats (``prev_valid`` False), as the loop does. At
+        keyframe 0 that is this keyframe, known only once attacked (``current``)."""
+        import torch
+
+        frames = []
+        for step in range(1, self.history + 1):
+            j = max(keyframe - step, 0)
+            if j < keyframe:
+                frames.append(self._seen[j][0])
+            else:
+                frames.append(current[0] if current is not None else prev[0, step - 1])
+        return torch.stack(frames)[None]

@@ -22,7 +22,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE
+from datamodules.spec import ABILITIES, CAMERA_NAMES, DEFAULT_IMAGE_SIZE
+from ma2t_pl.closed_loop.attacks import CameraAttackSpec
 from ma2t_pl.closed_loop.policies import (
     BlindPolicy,
     ConstantVelocityPolicy,
@@ -47,7 +48,8 @@ ABILITY_TITLES = {
 @dataclass(frozen=True)
 class PolicySpec:
     """How a worker builds a policy: ``kind`` expert / cv / blind (``blind_path``) / model
-    (``checkpoint`` with an optional ``class_path`` and ``init_args``)."""
+    (``checkpoint`` with an optional ``class_path`` and ``init_args``, and an optional camera
+    ``attack``)."""
 
     kind: str
     name: str
@@ -56,8 +58,16 @@ class PolicySpec:
     init_args: dict[str, Any] = field(default_factory=dict)
     blind_path: str | None = None
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
+    attack: CameraAttackSpec | None = None
+
+    @property
+    def image_shape(self) -> tuple[int, int, int, int]:
+        """One keyframe's camera images ``[N, 3, H, W]``."""
+        return (len(CAMERA_NAMES), 3, self.image_size[1], self.image_size[0])
 
     def build(self) -> Policy:
+        if self.attack is not None and self.kind != "model":
+            raise ValueError(f"policy {self.name}: attacks apply to model policies only")
         if self.kind == "expert":
             return ExpertPolicy()
         if self.kind == "cv":
@@ -72,7 +82,8 @@ class PolicySpec:
             if self.checkpoint is None:
                 raise ValueError("a model policy needs a checkpoint")
             model = load_model(Path(self.checkpoint), self.class_path, self.init_args)
-            policy = ModelPolicy(model, self.name)
+            attack = self.attack.build(self.image_shape) if self.attack is not None else None
+            policy = ModelPolicy(model, self.name, attack)
         else:
             raise ValueError(f"unknown policy kind {self.kind!r}")
         policy.name = self.name
@@ -209,7 +220,21 @@ def closed_loop_table(document: dict[str, Any]) -> str:
         "routes, the mean over the abilities with routes (Bench2Drive's ability_benchmark.py); "
         "merging, overtaking and give way: the world has no such scenario yet.",
     ]
+    policies = document.get("meta", {}).get("policies", {})
+    if policies:
+        lines += ["", "Rows:"]
+        lines += [f"- {name}: {row_inputs(policies.get(name, {}))}" for name in document["rows"]]
     return "\n".join(lines) + "\n"
+
+
+def row_inputs(policy: dict[str, Any]) -> str:
+    """What a row's policy sees, for the table: its attack, or that it is a clean reference."""
+    kind = policy.get("kind")
+    if kind in REFERENCE_POLICIES:
+        sees = "the true state" if kind == "expert" else "no cameras"
+        return f"reference row, never attacked ({kind} sees {sees})"
+    attack = policy.get("attack")
+    return "the cameras as rendered (no attack)" if attack is None else attack["description"]
 
 
 def infraction_table(document: dict[str, Any]) -> str:

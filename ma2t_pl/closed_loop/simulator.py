@@ -273,7 +273,8 @@ class Observation:
     ``batch`` is the spec layout with a batch of one (numpy): ``ego_status``, ``command``,
     ``lidar2global`` always; ``img``, ``lidar2img``, ``cam_intrinsic``, ``cam2lidar`` for a
     policy that needs images, and ``prev_*`` for one with a history. ``loop`` is the running
-    simulation itself, for privileged policies (the expert) only.
+    simulation itself, for privileged policies (the expert) and the white-box attack's reference
+    plan only. ``attacked_img`` is what an attacked model saw (the animation shows it).
     """
 
     time: float
@@ -282,6 +283,7 @@ class Observation:
     ego: VehicleState
     batch: dict[str, np.ndarray]
     loop: ClosedLoop
+    attacked_img: np.ndarray | None = None
 
 
 @dataclass
@@ -585,7 +587,9 @@ class ClosedLoop:
             (c.points.copy(), c.state(self.time) if c.plan else "stop")
             for c in self.route.setup.controls
         ]
-        images = obs.batch.get("img") if obs is not None else None
+        images = None
+        if obs is not None:
+            images = obs.attacked_img if obs.attacked_img is not None else obs.batch.get("img")
         if images is not None:
             front = (images[0, 0].transpose(1, 2, 0) * 255 + 0.5).astype(np.uint8)
         else:
