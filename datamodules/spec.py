@@ -6,9 +6,9 @@ names instead of repeating them.
 Frames and conventions (the same as UniAD/VAD on nuScenes):
 
 * **Ego frame**: x forward, y left, z up (nuScenes ``ego_pose``/``calibrated_sensor``).
-* **Lidar frame** (``LIDAR_TOP``): x right, y forward, z up; the sensor sits above the rear axle
-  with a -90 degree yaw relative to the ego frame, as on the real nuScenes rig. All targets are in
-  this frame, like UniAD's and VAD's.
+* **Lidar frame** (``LIDAR_TOP``): x right, y forward, z up; the sensor sits 0.94 m ahead of the
+  rear axle (``rig.LIDAR_TRANSLATION``) with a -90 degree yaw relative to the ego frame, as on the
+  real nuScenes rig. All targets are in this frame, like UniAD's and VAD's.
 * **Camera frame**: x right, y down, z forward (OpenCV pinhole).
 * **Yaw** of a box in the lidar frame: angle of the box's length axis from +x, counter-clockwise.
 * **Planning command** (UniAD's rule, ``trajectory_api.py``): on the last valid future ego point

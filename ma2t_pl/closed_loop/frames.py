@@ -3,15 +3,19 @@
 The closed loop moves points between three frames, and a sign slip between them makes a planner
 steer the wrong way, so every conversion lives here:
 
-* **lidar frame**: x right, y forward, origin above the rear axle (``datamodules/spec.py``). Our
-  models plan in it (``ego_fut_traj``), and it is also the frame Bench2Drive's
-  ``team_code/pid_controller.py`` reads: its UniAD and VAD agents pass ``sdc_traj`` /
-  ``ego_fut_preds`` in their lidar frame (``lidar2ego`` maps lidar x to ego -y and lidar y to ego
-  x), and the controller's steering angle ``pi/2 - atan2(y, x)`` is zero straight ahead along +y.
-  So a plan from our models goes to the controller unchanged.
-* **ego frame**: x forward, y left, same origin (nuScenes ``ego_pose``).
-* **world frame**: the simulator's x, y, yaw counter-clockwise from +x. A pose is the rear axle's
-  world position and heading (``datamodules/world.py``'s ``ego_frame_origin``).
+* **lidar frame**: x right, y forward, origin at the lidar, 0.94 m ahead of the rear axle
+  (``datamodules/spec.py``, ``datamodules/rig.py``'s ``LIDAR_TRANSLATION``). Our models plan in
+  it (``ego_fut_traj``), and it is also the frame Bench2Drive's ``team_code/pid_controller.py``
+  reads: its UniAD and VAD agents pass ``sdc_traj`` / ``ego_fut_preds`` in their lidar frame
+  (``lidar2ego`` maps lidar x to ego -y and lidar y to ego x), and the controller's steering
+  angle ``pi/2 - atan2(y, x)`` is zero straight ahead along +y. So a plan from our models goes to
+  the controller unchanged.
+* **ego frame**: x forward, y left (nuScenes ``ego_pose``), here with the lidar's origin: the
+  conversions only rotate, so the pose they take is the lidar origin's.
+* **world frame**: the simulator's x, y, yaw counter-clockwise from +x. A pose is a frame
+  origin's world position and the ego's heading; for plans the lidar origin
+  (``ClosedLoop.lidar_pose``), not the rear axle (``datamodules/world.py``'s
+  ``ego_frame_origin``).
 
 Points are arrays ``[..., 2]``; a pose is ``(x, y, yaw)``.
 """
@@ -20,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-Pose = tuple[float, float, float]  # rear axle x, y (m) and yaw (rad) in the world frame
+Pose = tuple[float, float, float]  # a frame origin's world x, y (m) and the ego's yaw (rad)
 
 
 def ego_to_lidar(points: np.ndarray) -> np.ndarray:
@@ -36,7 +40,7 @@ def lidar_to_ego(points: np.ndarray) -> np.ndarray:
 
 
 def world_to_ego(points: np.ndarray, pose: Pose) -> np.ndarray:
-    """World points -> the ego frame of ``pose`` (rear axle, heading)."""
+    """World points -> the ego frame of ``pose`` (its origin and heading)."""
     x, y, yaw = pose
     d = np.asarray(points, dtype=np.float64) - np.array([x, y])
     c, s = np.cos(yaw), np.sin(yaw)
