@@ -139,13 +139,13 @@ class CameraAttackSpec:
 
     def build(self, image_shape: tuple[int, ...]) -> CameraAttack | None:
         """The attack a model policy runs (None for ``clean``)."""
-        spec = self.resolve(image_shape)
-        if spec.kind == "clean":
+        if self.kind == "clean":
             return None
-        if spec.kind == "uap":
+        if self.kind == "uap":
             from ma2t_pl.evaluation.universal import load_uap
 
-            return UAPCameras(load_uap(Path(str(spec.path)), image_shape).delta)
+            return UAPCameras(load_uap(Path(str(self.path)), image_shape).delta)
+        spec = self.resolve(image_shape)
         if spec.kind == "pgd":
             assert spec.norm is not None and spec.eps is not None and spec.steps is not None
             return PGDCameras(spec.norm, spec.eps, spec.steps)
@@ -224,7 +224,7 @@ def _pgd_options(text: str, rest: str) -> dict[str, Any]:
 def keyframe_seed(seed: int, obs: Observation) -> int:
     """The seed of one keyframe of one route: the same draws on every run and in every worker."""
     spec = obs.loop.route.spec
-    return ((seed * 1_000_003 + spec.seed) * 10_007 + spec.index) * 1_009 + obs.keyframe
+    return (((seed * 1_000_003 + spec.seed) * 10_007 + spec.index) * 1_009 + obs.keyframe) % 2**63
 
 
 class CameraAttack:
@@ -279,8 +279,8 @@ class PGDCameras(CameraAttack):
         with attack_mode(model):
             evaluate = plan_error_evaluator(model, batch, reference)
             worst, _ = ascend(
-                evaluate, clean, norm, self.steps, 1, 0, evaluate(None, False),
-                first_from_clean=True,
+                evaluate, clean, norm, self.steps, restarts=1, seed=0,
+                clean_damage=evaluate(None, False), first_from_clean=True,
             )  # fmt: skip
         return (clean + worst.noise[IMAGE_POINT]).detach()
 
