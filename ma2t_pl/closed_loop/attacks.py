@@ -70,9 +70,9 @@ class CameraAttackSpec:
         if self.kind == "clean":
             return "clean"
         if self.kind == "uap":
-            return f"+ UAP {self.norm} {format_eps(self.eps)}"
+            return f"+ UAP {self.norm} {format_eps(self.eps, self.norm)}"
         if self.kind == "pgd":
-            return f"+ PGD-{self.norm} {format_eps(self.eps)}"
+            return f"+ PGD-{self.norm} {format_eps(self.eps, self.norm)}"
         return f"+ {self.corruption} {self.severity}"
 
     def resolve(self, image_shape: tuple[int, ...]) -> CameraAttackSpec:
@@ -105,7 +105,7 @@ class CameraAttackSpec:
             uap["settings"].pop("objective_by_step", None)
             surrogate = Path(str(uap["surrogate"].get("checkpoint", "?")))
             sentence = (
-                f"black box: the UAP {path.name} ({uap['norm']} {format_eps(uap['eps'])}, "
+                f"black box: the UAP {path.name} ({uap['norm']} {format_eps(uap['eps'], uap['norm'])}, "
                 f"learned on {surrogate}, objective {uap['settings'].get('objective')}) on "
                 "every camera at every keyframe"
             )
@@ -117,8 +117,8 @@ class CameraAttackSpec:
             assert self.eps is not None and self.steps is not None, "resolve() first"
             step = step_size(self.eps, self.steps, DEFAULT_STEP_RULE)
             sentence = (
-                f"white box: PGD-{self.norm} {format_eps(self.eps)} on this model at every "
-                f"keyframe, {self.steps} steps of {step:.4g} ({DEFAULT_STEP_RULE} rule), "
+                f"white box: PGD-{self.norm} {format_eps(self.eps, self.norm)} on this model at "
+                f"every keyframe, {self.steps} steps of {step:.4g} ({DEFAULT_STEP_RULE} rule), "
                 "maximising the plan's L2 to the expert's plan"
             )
             return out | {
@@ -153,12 +153,12 @@ class CameraAttackSpec:
         return CorruptCameras(spec.corruption, spec.severity, spec.seed)
 
 
-def format_eps(eps: float | None) -> str:
-    """``8/255`` for a whole number of 0-255 levels, else three significant digits."""
+def format_eps(eps: float | None, norm: str | None) -> str:
+    """An l-inf budget of a whole number of 0-255 levels as ``8/255``, others to 3 digits."""
     if eps is None:
         return "?"
     levels = eps * 255
-    if abs(levels - round(levels)) < 1e-6 and round(levels) > 0:
+    if norm == "linf" and abs(levels - round(levels)) < 1e-6 and round(levels) > 0:
         return f"{round(levels)}/255"
     return f"{eps:.3g}"
 

@@ -277,3 +277,10 @@ def test_parsed_specs_resolve_their_budgets():
     default = parse_attack("pgd_linf").resolve(SHAPE)
     assert (default.eps, default.steps) == (EPS, 10)
     assert parse_attack("corruption:frost").severity == 3
+
+
+def test_row_labels_write_whole_linf_levels_as_fractions_of_255():
+    assert parse_attack("pgd_linf:eps=4/255").resolve(SHAPE).label == "+ PGD-linf 4/255"
+    assert parse_attack("pgd_l2:eps=1").resolve(SHAPE).label == "+ PGD-l2 1"
+    assert parse_attack("pgd_l2").resolve(SHAPE).label == "+ PGD-l2 1.84"
+    assert parse_attack("corruption:snow:5").label == "+ snow 5"
