@@ -113,7 +113,8 @@ def camera_rig(image_size: tuple[int, int]) -> list[SensorCalibration]:
 
 
 def lidar_calibration() -> SensorCalibration:
-    """LIDAR_TOP: above the rear axle, yawed -90 degrees (lidar x = ego right, y = ego forward)."""
+    """LIDAR_TOP: 0.94 m ahead of the rear axle, yawed -90 degrees (lidar x = ego right, y = ego
+    forward)."""
     return SensorCalibration(
         "LIDAR_TOP", LIDAR_TRANSLATION, yaw_quaternion(np.deg2rad(LIDAR_YAW_DEG)), None
     )
