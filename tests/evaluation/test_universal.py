@@ -81,10 +81,17 @@ def test_the_uap_keeps_its_budget_and_beats_random_noise_on_held_out_frames(
 
 def test_the_same_seed_writes_the_same_file(surrogate, small_dataroot: Path, tmp_path: Path):
     cache = tmp_path / "cache"
-    a = learn(surrogate, small_dataroot, tmp_path / "a" / "uap.pt", "--seed", "3", cache=cache)
-    b = learn(surrogate, small_dataroot, tmp_path / "b" / "uap.pt", "--seed", "3", cache=cache)
+    short = ("--steps", "4")  # two passes over the 4 training frames: the order matters
+    a = learn(
+        surrogate, small_dataroot, tmp_path / "a" / "uap.pt", *short, "--seed", "3", cache=cache
+    )
+    b = learn(
+        surrogate, small_dataroot, tmp_path / "b" / "uap.pt", *short, "--seed", "3", cache=cache
+    )
     assert a.read_bytes() == b.read_bytes()
-    c = learn(surrogate, small_dataroot, tmp_path / "c" / "uap.pt", "--seed", "4", cache=cache)
+    c = learn(
+        surrogate, small_dataroot, tmp_path / "c" / "uap.pt", *short, "--seed", "4", cache=cache
+    )
     assert not torch.equal(load_uap(a).delta, load_uap(c).delta)
 
 
