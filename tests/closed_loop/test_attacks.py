@@ -117,8 +117,10 @@ def test_an_attacked_drive_differs_and_every_image_the_model_reads_is_in_budget(
         if norm is not None:
             p = math.inf if norm == "linf" else 2.0
             assert torch.linalg.vector_norm((img - base).flatten(), ord=p) <= eps * (1 + 1e-5)
-    seen_last = attacked.read[-1][1]
-    assert not torch.equal(seen_last, torch.from_numpy(attacked.clean[-1]))
+    if not text.startswith("pgd"):  # PGD keeps the clean image where no iterate does more harm
+        assert all(
+            not torch.equal(img, torch.from_numpy(attacked.clean[k])) for k, img in attacked.read
+        )
 
 
 def test_white_box_pgd_moves_the_plan_away_from_the_experts(short_route, tmp_path: Path):
