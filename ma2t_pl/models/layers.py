@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, PLAN_STEPS, BEVGrid
+from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, BEVGrid
 
 # Where a model reads ``batch["ego_status"]``: see :func:`checked_ego_status`.
 EgoStatus = Literal["planner", "bev", "none"]
@@ -275,49 +275,11 @@ def kinematic_prior(ego_status: Tensor, steps: int) -> Tensor:
     return step.cumsum(dim=1)
 
 
-# The spread of each EGO_STATUS_FIELDS entry (m/s, m/s^2, m/s^2, rad/s) in the synthetic
-# world's driving: :class:`EgoStatusBranch` divides by it, so every field reaches its first layer
-# on a similar scale (raw, the yaw rate is some 30 times smaller than the speed). Fixed, not
-# fitted: a model must not carry one dataset's statistics.
-EGO_STATUS_SCALE: tuple[float, ...] = (3.0, 1.0, 0.5, 0.1)
-
-
-class EgoStatusBranch(nn.Module):
-    """The planner's ego-status branch (``ego_status="planner"``): the blind planner's MLP
-    (:class:`ma2t_pl.baselines.BlindPlanner`: scaled status and one-hot command, two hidden
-    layers) giving cumulative waypoint offsets on the :func:`kinematic_prior`.
-
-    The camera-driven planning head adds its offsets to this plan, so what the cameras add is
-    a correction to what the ego status alone says: AD-MLP's ego MLP (Zhai et al. 2023) inside the end-to-end planner, with the
-    same inputs as the blind planner it is compared with. Li et al. (CVPR 2024) show the
-    shortcut this opens; ``ego_status="bev"`` closes it.
-    """
-
-    def __init__(self, hidden: int = 128) -> None:
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(len(EGO_STATUS_SCALE) + len(COMMAND_NAMES), hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, hidden),
-            nn.ReLU(),
-            nn.Linear(hidden, PLAN_STEPS * 2),
-        )
-        self.register_buffer("scale", torch.tensor(EGO_STATUS_SCALE), persistent=False)
-
-    def forward(self, ego_status: Tensor, command: Tensor) -> Tensor:
-        """``[B, PLAN_STEPS, 2]`` waypoints for ``ego_status [B, 4]`` and ``command [B]``."""
-        status = ego_status.to(self.scale.dtype)
-        onehot = F.one_hot(command, len(COMMAND_NAMES)).to(status.dtype)
-        offsets = self.net(torch.cat([status / self.scale, onehot], dim=-1))
-        return kinematic_prior(status, PLAN_STEPS) + offsets.view(-1, PLAN_STEPS, 2).cumsum(1)
-
-
 def checked_ego_status(value: str, model: str) -> str:
     """A model's ``ego_status`` option, after checking it is one of EGO_STATUS_OPTIONS.
 
-    * ``"planner"``: the planner reads the ego status: the plan is the :class:`EgoStatusBranch`'s
-      (the :func:`kinematic_prior` plus the blind planner's MLP) plus the camera-driven head's
-      offsets, and an embedding of it is added to the ego query (UniAD-mini's Motion also
+    * ``"planner"``: the planner reads the ego status (an embedding added to its ego query, and
+      the :func:`kinematic_prior` its plan is a residual on; UniAD-mini's Motion also
       extrapolates the ego query at the ego's speed).
     * ``"bev"``: an MLP of the ego status is added to every cell of the current frame's BEV
       (:func:`add_ego_status_to_bev`), as BEVFormer adds its CAN bus MLP to every BEV query

@@ -39,7 +39,6 @@ from ma2t_pl.models.layers import (
     CrossAttention,
     DenseHead,
     EgoStatus,
-    EgoStatusBranch,
     MotionDecoder,
     QueryDecoder,
     add_ego_status_to_bev,
@@ -47,6 +46,7 @@ from ma2t_pl.models.layers import (
     checked_command,
     checked_ego_status,
     decode_boxes,
+    kinematic_prior,
     mlp,
     standardise,
 )
@@ -93,9 +93,8 @@ class UniADMini(EndToEndModel):
       4x downsampled BEV; dice + BCE against ``occ_future``.
     * Plan: the ego motion queries with the command embedding (max over modes) plus an ego-status
       embedding attend to the agents' motion queries and BEV (``plan_layers`` rounds); 6
-      cumulative waypoint offsets added to the plan of the
-      ego-status branch (:class:`~ma2t_pl.models.layers.EgoStatusBranch`: the constant
-      acceleration / yaw-rate rollout of ``ego_status`` plus the blind planner's MLP);
+      cumulative waypoint offsets on the constant acceleration / yaw-rate rollout of
+      ``ego_status`` (:func:`~ma2t_pl.models.layers.kinematic_prior`);
       masked L2 plus UniAD's three-margin collision term.
 
     ``ego_status`` says where ``batch['ego_status']`` enters
@@ -196,9 +195,6 @@ class UniADMini(EndToEndModel):
         self.plan_agent_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
         self.plan_bev_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
         self.plan_head = mlp(dim, dim, PLAN_STEPS * 2)
-        self.plan_ego_status = None
-        if ego_status == "planner":  # the camera head adds to the ego-status branch's plan
-            self.plan_ego_status = EgoStatusBranch()
 
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
@@ -263,10 +259,8 @@ class UniADMini(EndToEndModel):
         for agent_attn, bev_attn in zip(self.plan_agent_attn, self.plan_bev_attn, strict=True):
             ego = bev_attn(agent_attn(ego, agent_ctx), tokens)
         plan = self.plan_head(ego.squeeze(1)).view(b, PLAN_STEPS, 2).cumsum(dim=1)
-        if self.plan_ego_status is not None:  # a residual on the ego-status branch's plan
-            plan = (
-                self.plan_ego_status(batch["ego_status"], checked_command(batch["command"])) + plan
-            )
+        if self.ego_status == "planner":  # a residual on the ego status's rollout
+            plan = kinematic_prior(batch["ego_status"], PLAN_STEPS) + plan
         out["plan_traj"] = plan
 
         losses: dict[str, Tensor] = {}

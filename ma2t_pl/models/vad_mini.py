@@ -42,7 +42,6 @@ from ma2t_pl.models.layers import (
     CrossAttention,
     DenseHead,
     EgoStatus,
-    EgoStatusBranch,
     MotionDecoder,
     QueryDecoder,
     add_ego_status_to_bev,
@@ -51,6 +50,7 @@ from ma2t_pl.models.layers import (
     checked_ego_status,
     decode_boxes,
     grid_to_unit,
+    kinematic_prior,
     mlp,
     standardise,
     unit_to_grid,
@@ -101,9 +101,9 @@ class VADMini(EndToEndModel):
       winner-takes-all on GT-matched queries.
     * Plan: an ego query (learned + ego-status embedding) attends to the agents' motion queries
       (max over modes), then to the map queries, and outputs a 6-step trajectory per command
-      (``plan_trajs_per_command [B, 3, 6, 2]``) as cumulative offsets added to the ego-status branch's plan for that command
-      (:class:`~ma2t_pl.models.layers.EgoStatusBranch`, the same as UniAD-mini's; VAD itself
-      regresses the offsets from zero); ``plan_traj`` is the one of ``batch['command']``.
+      (``plan_trajs_per_command [B, 3, 6, 2]``) as cumulative offsets on the constant
+      acceleration / yaw-rate rollout of ``ego_status`` (the same prior as UniAD-mini's; VAD
+      itself regresses the offsets from zero); ``plan_traj`` is the one of ``batch['command']``.
       Loss: L1 on the GT command's trajectory plus the collision term.
 
     ``ego_status`` says where ``batch['ego_status']`` enters
@@ -188,9 +188,6 @@ class VADMini(EndToEndModel):
         self.plan_agent_attn = CrossAttention(dim)
         self.plan_map_attn = CrossAttention(dim)
         self.plan_head = mlp(dim, dim, len(COMMAND_NAMES) * PLAN_STEPS * 2)
-        self.plan_ego_status = None
-        if ego_status == "planner":  # the camera head adds to the ego-status branch's plans
-            self.plan_ego_status = EgoStatusBranch()
 
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
@@ -233,13 +230,8 @@ class VADMini(EndToEndModel):
         ego = self.inject("plan", standardise(ego))
         offsets = self.plan_head(ego.squeeze(1)).view(b, len(COMMAND_NAMES), PLAN_STEPS, 2)
         plans = offsets.cumsum(2)
-        if self.plan_ego_status is not None:  # a residual on the ego-status branch's plans
-            status = batch["ego_status"]
-            per_command = [
-                self.plan_ego_status(status, torch.full_like(batch["command"], c))
-                for c in range(len(COMMAND_NAMES))
-            ]
-            plans = torch.stack(per_command, dim=1) + plans
+        if self.ego_status == "planner":  # a residual on the ego status's rollout
+            plans = kinematic_prior(batch["ego_status"], PLAN_STEPS).unsqueeze(1) + plans
         out["plan_trajs_per_command"] = plans
         out["plan_traj"] = plans[
             torch.arange(b, device=plans.device), checked_command(batch["command"])

@@ -37,13 +37,11 @@ def small_model(name: str, seed: int = 0, grid: BEVGrid = DEFAULT_BEV_GRID) -> E
 
 
 def small_model_without_plan_residual(name: str) -> EndToEndModel:
-    """``small_model(name)`` whose planning head and ego-status MLP output zero: its plans are
-    the kinematic prior alone."""
+    """``small_model(name)`` whose planning head outputs zero: its plans are the prior alone."""
     model = small_model(name)
     with torch.no_grad():
-        for head in (model.plan_head, model.plan_ego_status.net):
-            head[-1].weight.zero_()
-            head[-1].bias.zero_()
+        model.plan_head[-1].weight.zero_()
+        model.plan_head[-1].bias.zero_()
     return model
 
 

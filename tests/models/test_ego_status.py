@@ -11,17 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from ma2t_pl.baselines import BlindPlanner
 from ma2t_pl.cli import main
 from ma2t_pl.injection import EndToEndModel
-from ma2t_pl.models.layers import (
-    EGO_STATUS_OPTIONS,
-    EGO_STATUS_SCALE,
-    EgoStatusBranch,
-    add_ego_status_to_bev,
-    kinematic_prior,
-    mlp,
-)
+from ma2t_pl.models.layers import EGO_STATUS_OPTIONS, add_ego_status_to_bev, mlp
 from ma2t_pl.models.registry import build_model
 from tests.fake_batch import make_batch
 from tests.models.model_checks import COARSE_GRID, check_losses_have_gradients
@@ -105,33 +97,7 @@ def test_each_value_holds_only_its_own_ego_status_parameters(name: str) -> None:
     bev = build(name, ego_status="bev")
     missing, unexpected = bev.load_state_dict(build(name).state_dict(), strict=False)
     assert missing and all(k.startswith("bev_ego_status_embed.") for k in missing)
-    own = ("ego_status_embed.", "plan_ego_status.")
-    assert unexpected and all(k.startswith(own) for k in unexpected)
-
-
-@pytest.mark.parametrize("name", MODELS)
-def test_the_plan_is_the_ego_status_branch_plus_the_camera_heads_offsets(name: str) -> None:
-    model = build(name)
-    batch = make_batch(2, grid=COARSE_GRID)
-    with torch.no_grad():
-        branch = model.plan_ego_status(batch["ego_status"], batch["command"])
-        assert not torch.allclose(model(batch).outputs["plan_traj"], branch)
-        model.plan_head[-1].weight.zero_()
-        model.plan_head[-1].bias.zero_()
-        torch.testing.assert_close(model(batch).outputs["plan_traj"], branch)
-
-
-def test_the_ego_status_branch_is_the_blind_planners_mlp_on_the_kinematic_prior() -> None:
-    # the same inputs and network as the blind planner of ``ma2t baselines``, so a model's
-    # margin over that planner is what its cameras add
-    torch.manual_seed(0)
-    branch, blind = EgoStatusBranch(), BlindPlanner(len(EGO_STATUS_SCALE))
-    branch.net.load_state_dict(blind.net.state_dict())
-    status = torch.tensor([[8.0, -1.0, 0.2, 0.05], [0.0, 0.0, 0.0, 0.0], [3.0, 2.0, -0.4, -0.1]])
-    command = torch.tensor([0, 1, 2])
-    scaled = status / torch.tensor(EGO_STATUS_SCALE)
-    expected = kinematic_prior(status, 6) + blind(scaled, command).cumsum(1)
-    torch.testing.assert_close(branch(status, command), expected)
+    assert unexpected and all(k.startswith("ego_status_embed.") for k in unexpected)
 
 
 @pytest.mark.parametrize("history", [0, 2])
