@@ -158,6 +158,7 @@ def _first_scenes(seed: int, limit: int) -> dict[str, int]:
     return found
 
 
+@pytest.mark.slow  # CI keeps the hand-built manoeuvres and test_scenarios' 10-scene expert check
 def test_every_manoeuvre_of_the_catalogue_occurs_and_its_expert_never_collides() -> None:
     found = _first_scenes(seed=5, limit=40)
     assert set(found) == set(MANOEUVRES)
