@@ -1,8 +1,8 @@
-"""The three threat models of the inner maximisation: l-inf, l2 and l1 balls.
+"""The three threat models of every attack: l-inf, l2 and l1 balls.
 
 Each norm is a small object with ``random_init``, ``step`` and ``project`` so one PGD loop serves
-all three. Everything is per sample: dimension 0 is the batch, the norm is taken over all other
-dimensions together. Random starts:
+all three; :func:`make_norm` is the one place that builds them. Everything is per sample:
+dimension 0 is the batch, the norm is taken over all other dimensions together. Random starts:
 
 - l-inf: uniform in the cube ``[-eps, eps]^d``.
 - l2: a Gaussian vector normalised to the unit sphere (a uniform direction), scaled by a radius
@@ -145,3 +145,16 @@ class L1:
 
 
 Norm = Linf | L2 | L1
+
+
+def make_norm(
+    name: NormName, eps: float, step_size: float, l1_sparsity: float = DEFAULT_L1_SPARSITY
+) -> Norm:
+    """The norm ``name`` with radius ``eps`` and step ``step_size`` (``l1_sparsity``: l1 only)."""
+    if name == "linf":
+        return Linf(eps, step_size)
+    if name == "l2":
+        return L2(eps, step_size)
+    if name == "l1":
+        return L1(eps, step_size, sparsity=l1_sparsity)
+    raise ValueError(f"norm must be one of {', '.join(NORM_NAMES)}, got {name!r}")

@@ -1,19 +1,22 @@
-"""The inner maximisation of MA2T: PGD on the noise of every configured injection point.
+"""PGD: the one projected-ascent loop of every gradient attack, and the training adversary on it.
 
-Model-agnostic: the model is any :class:`EndToEndModel` whose forward routes its interface tensors
-through the active :class:`NoiseInjector`. Each of the ``steps`` iterations is one forward with
-the current noise, the objective (:mod:`ma2t_pl.adversary.objectives`), one
-``torch.autograd.grad`` per objective group onto that group's noise tensors (never
-``.backward()``: parameter ``.grad``, optimizer state and the DDP reducer stay untouched), then
-per point: optional MI-FGSM momentum on the l1-normalised gradient, the norm's step, the
-projection onto the point's ball after every step, and, for points with a ``value_range``
+:func:`projected_ascent` is the loop the training adversary and the evaluation's white-box
+attacks (:mod:`ma2t_pl.evaluation.white_box`) share. Each of its ``steps`` iterations is one
+call of the caller's forward with the current noise, which returns the objective as groups of
+(scalar, points); then one ``torch.autograd.grad`` per group onto that group's noise tensors
+(never ``.backward()``: parameter ``.grad``, optimizer state and the DDP reducer stay
+untouched), and per point: optional MI-FGSM momentum on the l1-normalised gradient, the norm's
+step, the projection onto the point's ball after every step, and, for points with a value range
 (image pixels), clipping so that ``clean + delta`` stays in range. Projection never needs the
 clean tensor; only the range clipping does, and it uses the clean tensor of the latest forward
 (a point downstream of other noise sees a clean tensor that moves with the upstream noise).
 
-The training step uses the final noise, as the paper does. ``keep_best`` instead returns the
-evaluated noise with the highest objective; the module losses are batch means, so "best" is per
-batch, not per sample.
+:func:`pgd_attack` is the inner maximisation of MA2T on that loop. Model-agnostic: the model is
+any :class:`EndToEndModel` whose forward routes its interface tensors through the active
+:class:`NoiseInjector`; the objective is :mod:`ma2t_pl.adversary.objectives`'. The training step
+uses the final noise, as the paper does. ``keep_best`` instead returns the evaluated noise with
+the highest objective; the module losses are batch means, so "best" is per batch, not per
+sample.
 """
 
 from __future__ import annotations
@@ -28,11 +31,94 @@ from torch import Tensor
 from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.config import AdversaryConfig
 from ma2t_pl.adversary.norms import Norm, per_sample_norm
-from ma2t_pl.adversary.objectives import objective_groups
+from ma2t_pl.adversary.objectives import Group, objective_groups
 from ma2t_pl.injection import EndToEndModel, InjectionPoint, NoiseInit, NoiseInjector, zeros_init
 
+ValueRange = tuple[float, float] | None
 StepCallback = Callable[[int, Mapping[str, Tensor], Mapping[str, Tensor]], None]
 """Called after each step with (step index, noise after projection and clipping, clean tensors)."""
+
+
+@dataclass
+class Forward:
+    """What one forward at the current noise gives the ascent.
+
+    ``groups``: the objective as (scalar, points whose noise ascends it); ``noise``: the leaf
+    noise tensors the forward used, per point (a point's noise may be created by the forward);
+    ``clean``: the clean tensor at every point, for the value-range clipping.
+    """
+
+    groups: list[Group]
+    noise: Mapping[str, Tensor]
+    clean: Mapping[str, Tensor]
+
+
+def projected_ascent(
+    forward: Callable[[dict[str, Tensor]], Forward],
+    noise: Mapping[str, Tensor],
+    norms: Mapping[str, Norm],
+    steps: int,
+    *,
+    value_ranges: Mapping[str, ValueRange] | None = None,
+    momentum: float = 0.0,
+    on_step: StepCallback | None = None,
+) -> dict[str, Tensor]:
+    """``steps`` projected steepest-ascent steps from ``noise``; returns the final noise.
+
+    ``norms`` names the points that ascend; ``noise`` may lack some of them when ``forward``
+    creates their start (the training adversary's noise takes its shape from the first
+    forward). ``momentum`` > 0 gives MI-FGSM steps; ``value_ranges`` the range of
+    ``clean + delta`` per point (missing or None: unbounded).
+    """
+    ranges = dict(value_ranges or {})
+    noise = {name: delta.detach().requires_grad_(True) for name, delta in noise.items()}
+    velocity: dict[str, Tensor] = {}
+    for step in range(steps):
+        seen = forward(noise)
+        grads = _noise_grads(seen.groups, seen.noise)
+        with torch.no_grad():
+            noise = {}
+            for name, norm in norms.items():
+                grad = grads[name]
+                if momentum > 0:
+                    grad = _momentum(velocity, name, grad, momentum)
+                delta = norm.project(seen.noise[name] + norm.step(grad))
+                delta = clip_to_range(delta, seen.clean[name], ranges.get(name))
+                noise[name] = delta.detach().requires_grad_(True)
+        if on_step is not None:
+            on_step(step, noise, seen.clean)
+    return noise
+
+
+def clip_to_range(delta: Tensor, clean: Tensor, value_range: ValueRange) -> Tensor:
+    """Keep ``clean + delta`` in ``value_range``; never grows any norm of ``delta``."""
+    if value_range is None:
+        return delta
+    lo, hi = value_range
+    return (clean + delta).clamp(lo, hi) - clean
+
+
+def _noise_grads(groups: list[Group], noise: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """One autograd.grad per group onto its own points; no path to the objective = zero grad."""
+    grads: dict[str, Tensor] = {}
+    for index, (objective, names) in enumerate(groups):
+        inputs = [noise[name] for name in names]
+        if objective.requires_grad:
+            found = torch.autograd.grad(
+                objective, inputs, retain_graph=index < len(groups) - 1, allow_unused=True
+            )
+        else:
+            found = (None,) * len(inputs)
+        for name, x, grad in zip(names, inputs, found, strict=True):
+            grads[name] = torch.zeros_like(x) if grad is None else grad
+    return grads
+
+
+def _momentum(velocity: dict[str, Tensor], name: str, grad: Tensor, mu: float) -> Tensor:
+    """MI-FGSM (Dong et al. 2018): ``g <- mu g + grad / ||grad||_1`` per sample."""
+    l1 = per_sample_norm(grad, 1).clamp(min=1e-12).reshape((-1,) + (1,) * (grad.dim() - 1))
+    velocity[name] = mu * velocity.get(name, torch.zeros_like(grad)) + grad / l1
+    return velocity[name]
 
 
 @dataclass
@@ -64,45 +150,40 @@ def pgd_attack(
     points = list(config.points)
     specs = {name: model.point(name) for name in points}
     init = _random_init(norms, specs) if config.random_start else zeros_init
-    noise: dict[str, Tensor] = {}
-    velocity: dict[str, Tensor] = {}
     objectives: list[Tensor] = []
     losses_seen: list[dict[str, Tensor]] = []
     best: tuple[float, dict[str, Tensor]] | None = None
 
-    with attack_mode(model, config.bn_mode):
-        for step in range(config.steps):
-            injector = NoiseInjector(set(points), noise=noise, init=init)
-            losses = model(batch, noise=injector).losses
-            _check_reached(points, injector)
-            groups = objective_groups(model, config, losses, loss_weights, points)
-            objective = sum(value.detach() for value, _ in groups)
-            objectives.append(objective)
-            losses_seen.append({k: v.detach() for k, v in losses.items()})
-            if config.keep_best:
-                best = _better(best, objective, injector.noise)
-            grads = _noise_grads(groups, injector.noise)
-            with torch.no_grad():
-                noise = {}
-                for name in points:
-                    grad = grads[name]
-                    if config.momentum > 0:
-                        grad = _momentum(velocity, name, grad, config.momentum)
-                    delta = norms[name].project(injector.noise[name] + norms[name].step(grad))
-                    delta = _clip_to_range(specs[name], delta, injector.clean[name])
-                    noise[name] = delta.detach().requires_grad_(True)
-            if on_step is not None:
-                on_step(step, noise, injector.clean)
+    def score(noise: dict[str, Tensor]) -> tuple[NoiseInjector, list[Group]]:
+        injector = NoiseInjector(set(points), noise=noise, init=init)
+        losses = model(batch, noise=injector).losses
+        _check_reached(points, injector)
+        groups = objective_groups(model, config, losses, loss_weights, points)
+        objectives.append(sum(value.detach() for value, _ in groups))
+        losses_seen.append({k: v.detach() for k, v in losses.items()})
+        return injector, groups
 
+    def forward(noise: dict[str, Tensor]) -> Forward:
+        nonlocal best
+        injector, groups = score(noise)
+        if config.keep_best:
+            best = _better(best, objectives[-1], injector.noise)
+        return Forward(groups, injector.noise, injector.clean)
+
+    with attack_mode(model, config.bn_mode):
+        noise = projected_ascent(
+            forward,
+            {},
+            norms,
+            config.steps,
+            value_ranges={name: spec.value_range for name, spec in specs.items()},
+            momentum=config.momentum,
+            on_step=on_step,
+        )
         if config.keep_best:
             with torch.no_grad():
-                injector = NoiseInjector(set(points), noise=noise)
-                losses = model(batch, noise=injector).losses
-                groups = objective_groups(model, config, losses, loss_weights, points)
-                objective = sum(value.detach() for value, _ in groups)
-            objectives.append(objective)
-            losses_seen.append({k: v.detach() for k, v in losses.items()})
-            best = _better(best, objective, noise)
+                score(noise)
+            best = _better(best, objectives[-1], noise)
             noise = best[1]
 
     return AttackResult(
@@ -116,17 +197,9 @@ def _random_init(norms: Mapping[str, Norm], specs: Mapping[str, InjectionPoint])
     """A random start inside each point's ball (see :mod:`norms`), clipped to its value range."""
 
     def init(name: str, x: Tensor) -> Tensor:
-        return _clip_to_range(specs[name], norms[name].random_init(x), x)
+        return clip_to_range(norms[name].random_init(x), x, specs[name].value_range)
 
     return init
-
-
-def _clip_to_range(point: InjectionPoint, delta: Tensor, clean: Tensor) -> Tensor:
-    """Keep ``clean + delta`` in the point's value range; never grows any norm of ``delta``."""
-    if point.value_range is None:
-        return delta
-    lo, hi = point.value_range
-    return (clean + delta).clamp(lo, hi) - clean
 
 
 def _check_reached(points: list[str], injector: NoiseInjector) -> None:
@@ -137,31 +210,6 @@ def _check_reached(points: list[str], injector: NoiseInjector) -> None:
             "passed through them: the model must call inject(name, x) there, or the points must "
             "be declared with declare_injection_points"
         )
-
-
-def _noise_grads(
-    groups: list[tuple[Tensor, list[str]]], noise: Mapping[str, Tensor]
-) -> dict[str, Tensor]:
-    """One autograd.grad per group onto its own points; no path to the objective = zero grad."""
-    grads: dict[str, Tensor] = {}
-    for index, (objective, names) in enumerate(groups):
-        inputs = [noise[name] for name in names]
-        if objective.requires_grad:
-            found = torch.autograd.grad(
-                objective, inputs, retain_graph=index < len(groups) - 1, allow_unused=True
-            )
-        else:
-            found = (None,) * len(inputs)
-        for name, x, grad in zip(names, inputs, found, strict=True):
-            grads[name] = torch.zeros_like(x) if grad is None else grad
-    return grads
-
-
-def _momentum(velocity: dict[str, Tensor], name: str, grad: Tensor, mu: float) -> Tensor:
-    """MI-FGSM: ``g <- mu g + grad / ||grad||_1`` per sample."""
-    l1 = per_sample_norm(grad, 1).clamp(min=1e-12).reshape((-1,) + (1,) * (grad.dim() - 1))
-    velocity[name] = mu * velocity.get(name, torch.zeros_like(grad)) + grad / l1
-    return velocity[name]
 
 
 def _better(

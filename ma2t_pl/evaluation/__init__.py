@@ -11,7 +11,7 @@ from ma2t_pl.evaluation.adaptive import (
 from ma2t_pl.evaluation.attacks import ATTACKS, autoattack, get_attack
 from ma2t_pl.evaluation.corruptions import CORRUPTIONS, SEVERITIES, CorruptImages, corrupt
 from ma2t_pl.evaluation.objectives import OBJECTIVES, damage_evaluator, plan_l2_per_sample
-from ma2t_pl.evaluation.threat import AttackOutput, ImageBudget, default_image_eps
+from ma2t_pl.evaluation.threat import AttackOutput, default_image_budget, default_image_eps
 
 __all__ = [
     "ADAPTIVE_ATTACKS",
@@ -23,12 +23,12 @@ __all__ = [
     "AdaptiveOutput",
     "AttackOutput",
     "CorruptImages",
-    "ImageBudget",
     "adaptive_attack",
     "adaptive_config",
     "autoattack",
     "corrupt",
     "damage_evaluator",
+    "default_image_budget",
     "default_image_eps",
     "get_attack",
     "plan_l2_per_sample",

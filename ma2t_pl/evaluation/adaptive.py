@@ -9,7 +9,7 @@ Built on the training adversary (:func:`ma2t_pl.adversary.pgd_attack`) with the 
 
 Budgets: l-inf :data:`ADAPTIVE_FEATURE_EPS` (the paper's 0.2) at every feature point and the
 white-box image default (l-inf 8/255) at image points; random start; ``K`` iterations of the
-evaluation's step rule at every point (:mod:`white_box`): ``2.5 eps / K`` with ``K = 10`` by
+evaluation's step rule at every point (:mod:`ma2t_pl.adversary.schedules`): ``2.5 eps / K`` with ``K = 10`` by
 default (Madry et al.), or the paper's protocol, ``eps / K`` with ``K = 5``.
 Damage per sample is the total loss for ``module_wise`` and ``sub_loss`` and the planning loss
 for ``plan_targeted`` (per-sample evaluation as in :mod:`objectives`). With several restarts the
@@ -25,18 +25,13 @@ from typing import Any
 from torch import Tensor
 
 from ma2t_pl.adversary.attack_mode import attack_mode
-from ma2t_pl.adversary.config import AdversaryConfig, PointBudget
+from ma2t_pl.adversary.budget import PointBudget
+from ma2t_pl.adversary.config import AdversaryConfig
 from ma2t_pl.adversary.pgd import pgd_attack
+from ma2t_pl.adversary.schedules import DEFAULT_STEP_RULE, StepRule, default_steps, step_size
 from ma2t_pl.evaluation.objectives import damage_evaluator
 from ma2t_pl.evaluation.selection import Worst
-from ma2t_pl.evaluation.threat import ImageBudget, clean_images
-from ma2t_pl.evaluation.white_box import (
-    DEFAULT_STEP_RULE,
-    StepRule,
-    check_counts,
-    default_steps,
-    step_size,
-)
+from ma2t_pl.evaluation.threat import check_counts, clean_images, default_image_budget
 from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.randomness import seeded
 
@@ -62,7 +57,7 @@ class AdaptiveOutput:
 def adaptive_config(
     model: EndToEndModel,
     kind: str,
-    image_budget: ImageBudget,
+    image_budget: PointBudget,
     feature_eps: float = ADAPTIVE_FEATURE_EPS,
     steps: int | None = None,
     step_rule: StepRule = DEFAULT_STEP_RULE,
@@ -95,7 +90,7 @@ def adaptive_attack(
     batch: Mapping[str, Any],
     kind: str,
     *,
-    image_budget: ImageBudget | None = None,
+    image_budget: PointBudget | None = None,
     feature_eps: float = ADAPTIVE_FEATURE_EPS,
     steps: int | None = None,
     restarts: int = 1,
@@ -107,7 +102,7 @@ def adaptive_attack(
     steps = default_steps(step_rule) if steps is None else steps
     check_counts(steps, restarts)
     clean = clean_images(dict(batch))
-    budget = image_budget or ImageBudget.default("linf", clean)
+    budget = image_budget or default_image_budget("linf", clean)
     config = adaptive_config(model, kind, budget, feature_eps, steps, step_rule)
     objective = "plan" if kind == "plan_targeted" else "total"
     with attack_mode(model):

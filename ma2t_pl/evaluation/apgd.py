@@ -38,17 +38,17 @@ import torch
 from torch import Tensor
 
 from ma2t_pl.adversary.attack_mode import attack_mode
-from ma2t_pl.adversary.norms import L2, Linf
+from ma2t_pl.adversary.budget import PointBudget
 from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
     AttackOutput,
-    ImageBudget,
+    check_counts,
     clean_images,
     clip_to_pixels,
+    resolve_budget,
 )
-from ma2t_pl.evaluation.white_box import check_counts, resolve_budget
 from ma2t_pl.randomness import seeded
 
 MOMENTUM = 0.75
@@ -75,7 +75,7 @@ def _rows(x: Tensor, like: Tensor) -> Tensor:
 def apgd_ascent(
     evaluate: Evaluate,
     clean: Tensor,
-    budget: ImageBudget,
+    budget: PointBudget,
     steps: int,
     restarts: int,
     seed: int,
@@ -84,8 +84,8 @@ def apgd_ascent(
 ) -> tuple[Worst, int]:
     """APGD with restarts; (per-sample worst, number of evaluations). ``start`` fixes restart 0."""
     if budget.norm not in ("linf", "l2"):
-        raise ValueError(f"APGD works in the linf or l2 norm, got an ImageBudget({budget.norm})")
-    direction = Linf(budget.eps, 1.0) if budget.norm == "linf" else L2(budget.eps, 1.0)
+        raise ValueError(f"APGD works in the linf or l2 norm, got a PointBudget({budget.norm})")
+    direction = budget.make_norm(1.0)  # a unit step: APGD scales it by eta
     checks = set(checkpoints(steps))
     worst = Worst({IMAGE_POINT: torch.zeros_like(clean)}, clean_damage)
     evaluations = 0
@@ -147,7 +147,7 @@ def apgd_ascent(
 def apgd(
     model: Any,
     batch: Mapping[str, Any],
-    budget: ImageBudget | None = None,
+    budget: PointBudget | None = None,
     *,
     steps: int = APGD_STEPS,
     restarts: int = APGD_RESTARTS,

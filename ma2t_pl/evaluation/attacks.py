@@ -21,22 +21,21 @@ from typing import Any
 import torch
 
 from ma2t_pl.adversary.attack_mode import attack_mode
+from ma2t_pl.adversary.budget import PointBudget
+from ma2t_pl.adversary.schedules import DEFAULT_STEP_RULE, StepRule
 from ma2t_pl.evaluation.apgd import APGD_RESTARTS, APGD_STEPS, apgd
 from ma2t_pl.evaluation.objectives import ObjectiveName, damage_evaluator
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.square import DEFAULT_QUERIES, square
-from ma2t_pl.evaluation.threat import IMAGE_POINT, AttackOutput, ImageBudget, clean_images
+from ma2t_pl.evaluation.threat import IMAGE_POINT, AttackOutput, clean_images, resolve_budget
 from ma2t_pl.evaluation.white_box import (
     DEFAULT_RESTARTS,
-    DEFAULT_STEP_RULE,
-    StepRule,
     fgsm,
     mifgsm,
     pgd,
     pgd_l1,
     pgd_l2,
     pgd_linf,
-    resolve_budget,
 )
 
 Attack = Callable[..., AttackOutput]
@@ -46,7 +45,7 @@ def _apgd_on(fixed: ObjectiveName) -> Attack:
     def attack(
         model: Any,
         batch: Mapping[str, Any],
-        budget: ImageBudget | None = None,
+        budget: PointBudget | None = None,
         *,
         steps: int = APGD_STEPS,
         restarts: int = APGD_RESTARTS,
@@ -79,7 +78,7 @@ apgd_plan = _apgd_on("plan")
 def autoattack(
     model: Any,
     batch: Mapping[str, Any],
-    budget: ImageBudget | None = None,
+    budget: PointBudget | None = None,
     *,
     steps: int | None = None,
     restarts: int = DEFAULT_RESTARTS,

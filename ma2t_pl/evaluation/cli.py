@@ -17,6 +17,7 @@ from typing import Any
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
+from ma2t_pl.adversary.schedules import STEP_RULES
 from ma2t_pl.evaluation.objectives import OBJECTIVES
 from ma2t_pl.evaluation.runner import (
     AttackSettings,
@@ -25,7 +26,6 @@ from ma2t_pl.evaluation.runner import (
     parse_attacks,
     unique_names,
 )
-from ma2t_pl.evaluation.white_box import STEP_RULES
 
 DEFAULT_ATTACKS = "clean,fgsm,mifgsm,pgd_linf,pgd_l2,pgd_l1,autoattack"
 DATA_OPTIONS = (

@@ -58,6 +58,13 @@ from lightning.pytorch.utilities import rank_zero_only
 from torch import Tensor, nn
 from torchmetrics import Metric
 
+from ma2t_pl.adversary.schedules import (
+    DEFAULT_STEP_RULE,
+    MADRY_FACTOR,
+    StepRule,
+    check_step_rule,
+    default_steps,
+)
 from ma2t_pl.checkpoints import MODEL_CLASS_KEY, load_checkpoint, load_model_weights
 from ma2t_pl.evaluation.adaptive import ADAPTIVE_ATTACKS, adaptive_attack
 from ma2t_pl.evaluation.apgd import APGD_RESTARTS, APGD_STEPS
@@ -83,14 +90,7 @@ from ma2t_pl.evaluation.sanity import (
     transfer_checks,
 )
 from ma2t_pl.evaluation.transfer import PerturbationStore, strongest
-from ma2t_pl.evaluation.white_box import (
-    DEFAULT_RESTARTS,
-    DEFAULT_STEP_RULE,
-    MADRY_FACTOR,
-    StepRule,
-    check_step_rule,
-    default_steps,
-)
+from ma2t_pl.evaluation.white_box import DEFAULT_RESTARTS
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.metrics import build_metrics
 

@@ -35,10 +35,16 @@ from typing import Any
 import torch
 
 from ma2t_pl.adversary.attack_mode import attack_mode
+from ma2t_pl.adversary.budget import PointBudget
+from ma2t_pl.adversary.schedules import PAPER_STEPS
 from ma2t_pl.evaluation.attacks import ATTACKS
 from ma2t_pl.evaluation.objectives import ObjectiveName, damage_evaluator
-from ma2t_pl.evaluation.threat import IMAGE_POINT, AttackOutput, ImageBudget, clip_to_pixels
-from ma2t_pl.evaluation.white_box import DEFAULT_STEPS
+from ma2t_pl.evaluation.threat import (
+    IMAGE_POINT,
+    AttackOutput,
+    clip_to_pixels,
+    default_image_budget,
+)
 from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.randomness import seeded
 
@@ -118,18 +124,18 @@ def budget_check(
     batch: Mapping[str, Any],
     attack: Attack = ATTACKS["pgd_linf"],
     *,
-    steps: int = DEFAULT_STEPS,
+    steps: int = PAPER_STEPS,
     restarts: int = 1,
     objective: ObjectiveName = "total",
     seed: int = 0,
 ) -> SanityCheck:
-    eps0 = ImageBudget.default("linf", batch["img"]).eps
+    eps0 = default_image_budget("linf", batch["img"]).eps
     eps = [f * eps0 for f in BUDGET_FRACTIONS]
     outs = [
         attack(
             model,
             batch,
-            ImageBudget("linf", e),
+            PointBudget("linf", e),
             steps=steps,
             restarts=restarts,
             objective=objective,
@@ -152,7 +158,7 @@ def steps_check(
     batch: Mapping[str, Any],
     attack: Attack = ATTACKS["pgd_linf"],
     *,
-    steps: int = DEFAULT_STEPS,
+    steps: int = PAPER_STEPS,
     restarts: int = 1,
     objective: ObjectiveName = "total",
     seed: int = 0,
@@ -190,7 +196,7 @@ def comparison_checks(
     pgd: Attack = ATTACKS["pgd_linf"],
     fgsm: Attack = ATTACKS["fgsm"],
     *,
-    steps: int = DEFAULT_STEPS,
+    steps: int = PAPER_STEPS,
     restarts: int = 1,
     objective: ObjectiveName = "total",
     seed: int = 0,
@@ -199,7 +205,7 @@ def comparison_checks(
     common = {"restarts": restarts, "objective": objective, "seed": seed}
     pgd_damage = _mean(pgd(model, batch, steps=steps, **common).damage)
     fgsm_damage = _mean(fgsm(model, batch, **common).damage)
-    eps = ImageBudget.default("linf", batch["img"]).eps
+    eps = default_image_budget("linf", batch["img"]).eps
     random_damage = random_noise_damage(model, batch, eps, objective, seed)
     checks = []
     for name, other, label in (
@@ -224,14 +230,14 @@ def unbounded_check(
     batch: Mapping[str, Any],
     pgd: Attack = ATTACKS["pgd_linf"],
     *,
-    steps: int = DEFAULT_STEPS,
+    steps: int = PAPER_STEPS,
     restarts: int = 1,
     seed: int = 0,
 ) -> SanityCheck:
     out = pgd(
         model,
         batch,
-        ImageBudget("linf", 1.0),
+        PointBudget("linf", 1.0),
         steps=steps,
         restarts=restarts,
         objective="plan",
@@ -254,7 +260,7 @@ def batch_checks(
     *,
     pgd: Attack = ATTACKS["pgd_linf"],
     fgsm: Attack = ATTACKS["fgsm"],
-    steps: int = DEFAULT_STEPS,
+    steps: int = PAPER_STEPS,
     restarts: int = 1,
     objective: ObjectiveName = "total",
     seed: int = 0,

@@ -20,16 +20,17 @@ import torch
 from torch import Tensor
 
 from ma2t_pl.adversary.attack_mode import attack_mode
+from ma2t_pl.adversary.budget import PointBudget
 from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
     AttackOutput,
-    ImageBudget,
+    check_counts,
     clean_images,
     clip_to_pixels,
+    resolve_budget,
 )
-from ma2t_pl.evaluation.white_box import check_counts, resolve_budget
 from ma2t_pl.randomness import generator
 
 DEFAULT_QUERIES = 100
@@ -98,7 +99,7 @@ def square_search(
 def square(
     model: Any,
     batch: Mapping[str, Any],
-    budget: ImageBudget | None = None,
+    budget: PointBudget | None = None,
     *,
     steps: int = DEFAULT_QUERIES,
     restarts: int = 1,

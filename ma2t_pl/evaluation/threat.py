@@ -1,14 +1,16 @@
 """The image threat model of the evaluation attacks and what every evaluation attack returns.
 
-Budget mapping. All image budgets are in our [0, 1] pixels and apply per sample to the whole
-``img`` tensor ``[N, 3, H, W]`` (all six cameras together).
+Budget mapping. All image budgets are :class:`~ma2t_pl.adversary.PointBudget` in our [0, 1]
+pixels and apply per sample to the whole ``img`` tensor ``[N, 3, H, W]`` (all six cameras
+together).
 
 - The paper's l-inf 0.2 is in its models' pipeline units (0-255 pixels normalised with std 1),
   so it is ``0.2 / 255`` here (:func:`ma2t_pl.adversary.image_budget_from_paper`); its l1 and l2
   budgets (240 and 288,000) are derived from that l-inf and the nuScenes image size and have no
   meaningful counterpart at our image size.
 - Our training configs use l-inf 8/255 (the public MA2T code); the evaluation default is the same
-  (:data:`EVAL_LINF_EPS`), so evaluation attacks the budget the robust models were trained for.
+  (:data:`~ma2t_pl.adversary.REFERENCE_IMAGE_EPS`), so evaluation attacks the budget the robust
+  models were trained for.
 - The l2 and l1 defaults are the common CIFAR-10 budgets (l2 0.5, l1 12 on ``n = 3072`` pixel
   values) scaled to ``n`` pixel values by ``sqrt(n / 3072)`` and ``n / 3072``: the scaling that
   keeps the per-coordinate size of a perturbation spread over all coordinates. For
@@ -23,11 +25,13 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-from ma2t_pl.adversary.norms import DEFAULT_L1_SPARSITY, L1, L2, NORM_NAMES, Linf, Norm, NormName
+from ma2t_pl.adversary.budget import REFERENCE_IMAGE_EPS, PointBudget
+from ma2t_pl.adversary.norms import NORM_NAMES, NormName
+from ma2t_pl.adversary.pgd import clip_to_range
 
 IMAGE_POINT = "img"
 """The injection point every image attack perturbs (both mini models declare it)."""
-EVAL_LINF_EPS = 8 / 255
+PIXEL_RANGE = (0.0, 1.0)
 CIFAR_PIXEL_VALUES = 3 * 32 * 32
 CIFAR_L2_EPS = 0.5
 CIFAR_L1_EPS = 12.0
@@ -39,7 +43,7 @@ def default_image_eps(norm: NormName, image_shape: tuple[int, ...]) -> float:
         raise ValueError(f"image budget norm must be one of {', '.join(NORM_NAMES)}, got {norm!r}")
     ratio = math.prod(image_shape) / CIFAR_PIXEL_VALUES
     if norm == "linf":
-        return EVAL_LINF_EPS
+        return REFERENCE_IMAGE_EPS
     if norm == "l2":
         return CIFAR_L2_EPS * math.sqrt(ratio)
     return CIFAR_L1_EPS * ratio
@@ -57,35 +61,28 @@ def parse_eps(text: str) -> float:
     return value
 
 
-@dataclass(frozen=True)
-class ImageBudget:
-    """The ball an attack's image perturbation stays in (per sample, all cameras together)."""
+ImageBudget = PointBudget
+"""The name ``ma2t_pl.closed_loop.attacks`` imports the image budget by: the one budget class."""
 
-    norm: NormName
-    eps: float
-    l1_sparsity: float = DEFAULT_L1_SPARSITY
 
-    def __post_init__(self) -> None:
-        if self.norm not in NORM_NAMES:
-            raise ValueError(
-                f"ImageBudget.norm must be one of {', '.join(NORM_NAMES)}, got {self.norm!r}"
-            )
-        if not (isinstance(self.eps, (int, float)) and math.isfinite(self.eps) and self.eps > 0):
-            raise ValueError(f"ImageBudget.eps must be a finite number > 0, got {self.eps!r}")
-        if not 0 < self.l1_sparsity <= 1:
-            raise ValueError(f"ImageBudget.l1_sparsity must be in (0, 1], got {self.l1_sparsity}")
+def default_image_budget(norm: NormName, img: Tensor) -> PointBudget:
+    """The evaluation default of ``norm`` for a batch of images ``[B, N, 3, H, W]``."""
+    return PointBudget(norm, default_image_eps(norm, tuple(img.shape[1:])))
 
-    @classmethod
-    def default(cls, norm: NormName, img: Tensor) -> ImageBudget:
-        """The evaluation default of ``norm`` for a batch of images ``[B, N, 3, H, W]``."""
-        return cls(norm, default_image_eps(norm, tuple(img.shape[1:])))
 
-    def make_norm(self, step_size: float) -> Norm:
-        if self.norm == "linf":
-            return Linf(self.eps, step_size)
-        if self.norm == "l2":
-            return L2(self.eps, step_size)
-        return L1(self.eps, step_size, sparsity=self.l1_sparsity)
+def resolve_budget(budget: PointBudget | None, img: Tensor, norm: str | None) -> PointBudget:
+    """The given budget (checked against an attack's fixed ``norm``) or the default one."""
+    if budget is None:
+        return default_image_budget(norm or "linf", img)
+    if norm is not None and budget.norm != norm:
+        raise ValueError(f"this attack works in the {norm} norm, got a PointBudget({budget.norm})")
+    return budget
+
+
+def check_counts(steps: int, restarts: int) -> None:
+    for name, value in (("steps", steps), ("restarts", restarts)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"attack {name} must be an integer >= 1, got {value!r}")
 
 
 @dataclass
@@ -107,7 +104,7 @@ class AttackOutput:
 
 def clip_to_pixels(delta: Tensor, clean: Tensor) -> Tensor:
     """Keep ``clean + delta`` in [0, 1]; shrinks every coordinate, so no norm grows."""
-    return (clean + delta).clamp(0.0, 1.0) - clean
+    return clip_to_range(delta, clean, PIXEL_RANGE)
 
 
 def clean_images(batch: dict | object) -> Tensor:

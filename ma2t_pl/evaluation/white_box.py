@@ -1,20 +1,16 @@
 """Gradient attacks on the camera images: FGSM, MI-FGSM and PGD in l-inf, l2 and l1.
 
 Every attack perturbs the ``img`` injection point through the model's :class:`NoiseInjector`, so
-it works on any :class:`EndToEndModel`; pixels stay in [0, 1] and the perturbation in the budget
-(the norms and the exact l1 projection are those of :mod:`ma2t_pl.adversary.norms`). Every
-attack keeps per sample the perturbation with the highest objective among all iterates of all
-restarts (and the clean image); 5 restarts by default.
+it works on any :class:`EndToEndModel`; pixels stay in [0, 1] and the perturbation in the budget.
+The iterations are the training adversary's loop (:func:`ma2t_pl.adversary.projected_ascent`,
+its norms and step rules, :mod:`ma2t_pl.adversary.schedules`) on the per-sample objective of
+:mod:`objectives`. Every attack keeps per sample the perturbation with the highest objective
+among all iterates of all restarts (and the clean image); 5 restarts by default.
 
-Step rules of PGD (:data:`STEP_RULES`), ``K`` steps in a ball of radius ``eps``:
-
-- ``"madry"`` (the default): steps of ``2.5 eps / K``, ``K = 10`` (:data:`MADRY_STEPS`), as
-  Madry et al. (2018) evaluate; the iterate can cross the ball and come back.
-- ``"paper"``: the MA2T paper's evaluation protocol, ``K = 5`` steps of ``eps / K``
-  (:data:`PAPER_STEPS`). Summed, its steps span the ball's radius exactly once, so an ascent that
-  turns even once cannot reach the boundary: a plain PGD with more or larger steps beats it.
-
-Training keeps the paper's ``eps / K`` (:func:`ma2t_pl.adversary.config.default_step_size`).
+PGD takes ``K`` steps of its step rule: Madry et al.'s ``2.5 eps / K`` with ``K = 10`` by
+default, or the MA2T paper's protocol, ``K = 5`` steps of ``eps / K``, which summed span the
+ball's radius exactly once, so an ascent that turns even once cannot reach the boundary: a plain
+PGD with more or larger steps beats it. Training keeps the paper's ``eps / K``.
 
 Starts: PGD starts every restart at a random point of the ball (the norms' ``random_init``:
 uniform cube for l-inf, uniform direction times uniform radius for l2 and l1). FGSM and MI-FGSM
@@ -27,60 +23,37 @@ apply to it. MI-FGSM: ``g <- mu g + grad / ||grad||_1`` per sample (``mu = 1``),
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from ma2t_pl.adversary.attack_mode import attack_mode
-from ma2t_pl.adversary.norms import Norm, per_sample_norm
+from ma2t_pl.adversary.budget import PointBudget
+from ma2t_pl.adversary.norms import Norm
+from ma2t_pl.adversary.pgd import Forward, projected_ascent
+from ma2t_pl.adversary.schedules import (
+    DEFAULT_STEP_RULE,
+    PAPER_STEPS,
+    StepRule,
+    default_steps,
+    step_size,
+)
 from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
+    PIXEL_RANGE,
     AttackOutput,
-    ImageBudget,
+    check_counts,
     clean_images,
     clip_to_pixels,
+    resolve_budget,
 )
 from ma2t_pl.randomness import seeded
 
-StepRule = Literal["madry", "paper"]
-STEP_RULES: tuple[str, ...] = ("madry", "paper")
-DEFAULT_STEP_RULE: StepRule = "madry"
-MADRY_FACTOR = 2.5
-MADRY_STEPS = 10
-PAPER_STEPS = 5
-DEFAULT_STEPS = PAPER_STEPS
-"""The paper's step count (MI-FGSM's default, the sanity checks' and the paper protocol's)."""
 DEFAULT_RESTARTS = 5
 MIFGSM_MU = 1.0
-
-
-def check_step_rule(rule: str) -> None:
-    if rule not in STEP_RULES:
-        raise ValueError(f"step rule must be one of {', '.join(STEP_RULES)}, got {rule!r}")
-
-
-def default_steps(rule: StepRule = DEFAULT_STEP_RULE) -> int:
-    """The step count ``K`` of a step rule's protocol: 10 (Madry et al.) or 5 (the paper)."""
-    check_step_rule(rule)
-    return MADRY_STEPS if rule == "madry" else PAPER_STEPS
-
-
-def step_size(eps: float, steps: int, rule: StepRule = DEFAULT_STEP_RULE) -> float:
-    """The PGD step of ``rule``: ``2.5 eps / K`` (Madry et al.) or ``eps / K`` (the paper)."""
-    check_step_rule(rule)
-    return (MADRY_FACTOR if rule == "madry" else 1.0) * eps / steps
-
-
-def resolve_budget(budget: ImageBudget | None, img: Tensor, norm: str | None) -> ImageBudget:
-    """The given budget (checked against an attack's fixed ``norm``) or the default one."""
-    if budget is None:
-        return ImageBudget.default(norm or "linf", img)
-    if norm is not None and budget.norm != norm:
-        raise ValueError(f"this attack works in the {norm} norm, got an ImageBudget({budget.norm})")
-    return budget
 
 
 def ascend(
@@ -94,41 +67,39 @@ def ascend(
     momentum: float = 0.0,
     first_from_clean: bool = False,
 ) -> tuple[Worst, int]:
-    """Steepest-ascent iterations with projection and restarts; (per-sample worst, evaluations).
+    """Projected ascent with restarts; (per-sample worst, evaluations).
 
-    The clean image (``clean_damage``) is the first candidate.
+    The clean image (``clean_damage``) is the first candidate; every iterate, and the final one
+    of every restart, is offered.
     """
     check_counts(steps, restarts)
     worst = Worst({IMAGE_POINT: torch.zeros_like(clean)}, clean_damage)
     evaluations = 0
+
+    def forward(noise: dict[str, Tensor]) -> Forward:
+        nonlocal evaluations
+        damage = evaluate(noise, True)
+        evaluations += 1
+        worst.offer(noise, damage)
+        return Forward([(damage.value.sum(), [IMAGE_POINT])], noise, {IMAGE_POINT: clean})
+
     for restart in range(restarts):
         if first_from_clean and restart == 0:
-            delta = torch.zeros_like(clean)
+            start = torch.zeros_like(clean)
         else:
             with seeded(seed + restart, clean.device):
-                delta = clip_to_pixels(norm.random_init(clean), clean)
-        velocity = torch.zeros_like(clean)
-        for _ in range(steps):
-            delta = delta.detach().requires_grad_(True)
-            damage = evaluate({IMAGE_POINT: delta}, True)
-            evaluations += 1
-            worst.offer({IMAGE_POINT: delta}, damage)
-            (grad,) = torch.autograd.grad(damage.value.sum(), delta)
-            with torch.no_grad():
-                if momentum > 0:
-                    l1 = per_sample_norm(grad, 1).clamp(min=1e-12)
-                    velocity = momentum * velocity + grad / l1.reshape(-1, *[1] * (grad.dim() - 1))
-                    grad = velocity
-                delta = clip_to_pixels(norm.project(delta + norm.step(grad)), clean)
-        worst.offer({IMAGE_POINT: delta}, evaluate({IMAGE_POINT: delta}, False))
+                start = clip_to_pixels(norm.random_init(clean), clean)
+        final = projected_ascent(
+            forward,
+            {IMAGE_POINT: start},
+            {IMAGE_POINT: norm},
+            steps,
+            value_ranges={IMAGE_POINT: PIXEL_RANGE},
+            momentum=momentum,
+        )
+        worst.offer(final, evaluate(final, False))
         evaluations += 1
     return worst, evaluations
-
-
-def check_counts(steps: int, restarts: int) -> None:
-    for name, value in (("steps", steps), ("restarts", restarts)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"attack {name} must be an integer >= 1, got {value!r}")
 
 
 def _run(
@@ -157,7 +128,7 @@ def _run(
 def fgsm(
     model: Any,
     batch: Mapping[str, Any],
-    budget: ImageBudget | None = None,
+    budget: PointBudget | None = None,
     *,
     steps: int = 1,
     restarts: int = 1,
@@ -168,15 +139,13 @@ def fgsm(
     """One ``eps * sign(grad)`` step from the clean image (``steps`` must be 1)."""
     if steps != 1:
         raise ValueError(f"fgsm takes exactly one step, got steps={steps}")
-    img = clean_images(dict(batch))
-    budget = resolve_budget(budget, img, "linf")
-    norm = budget.make_norm(budget.eps)
+    budget = resolve_budget(budget, clean_images(dict(batch)), "linf")
     return _run(
         model,
         batch,
         objective,
         weights,
-        norm=norm,
+        norm=budget.make_norm(budget.eps),
         steps=1,
         restarts=restarts,
         seed=seed,
@@ -187,24 +156,23 @@ def fgsm(
 def mifgsm(
     model: Any,
     batch: Mapping[str, Any],
-    budget: ImageBudget | None = None,
+    budget: PointBudget | None = None,
     *,
-    steps: int = DEFAULT_STEPS,
+    steps: int = PAPER_STEPS,
     restarts: int = DEFAULT_RESTARTS,
     objective: ObjectiveName = "total",
     weights: Mapping[str, float] | None = None,
     seed: int = 0,
 ) -> AttackOutput:
-    """MI-FGSM (Dong et al. 2018): sign steps on the accumulated l1-normalised gradient."""
-    img = clean_images(dict(batch))
-    budget = resolve_budget(budget, img, "linf")
-    norm = budget.make_norm(budget.eps / steps)
+    """MI-FGSM (Dong et al. 2018): sign steps of ``eps / steps`` on the accumulated
+    l1-normalised gradient."""
+    budget = resolve_budget(budget, clean_images(dict(batch)), "linf")
     return _run(
         model,
         batch,
         objective,
         weights,
-        norm=norm,
+        norm=budget.make_norm(budget.eps / steps),
         steps=steps,
         restarts=restarts,
         seed=seed,
@@ -216,7 +184,7 @@ def mifgsm(
 def pgd(
     model: Any,
     batch: Mapping[str, Any],
-    budget: ImageBudget | None = None,
+    budget: PointBudget | None = None,
     *,
     steps: int | None = None,
     restarts: int = DEFAULT_RESTARTS,
@@ -226,7 +194,7 @@ def pgd(
     step_rule: StepRule = DEFAULT_STEP_RULE,
 ) -> AttackOutput:
     """PGD (Madry et al. 2018) in the budget's norm, ``steps`` (default: the rule's ``K``) of
-    :func:`step_size`.
+    :func:`~ma2t_pl.adversary.schedules.step_size`.
 
     The first restart starts at the clean image, the others at random points: with the paper's
     step ``eps / steps`` a random start cannot reach the corners of the ball that FGSM's one
@@ -234,15 +202,13 @@ def pgd(
     """
     steps = default_steps(step_rule) if steps is None else steps
     check_counts(steps, restarts)
-    img = clean_images(dict(batch))
-    budget = resolve_budget(budget, img, None)
-    norm = budget.make_norm(step_size(budget.eps, steps, step_rule))
+    budget = resolve_budget(budget, clean_images(dict(batch)), None)
     return _run(
         model,
         batch,
         objective,
         weights,
-        norm=norm,
+        norm=budget.make_norm(step_size(budget.eps, steps, step_rule)),
         steps=steps,
         restarts=restarts,
         seed=seed,
@@ -254,7 +220,7 @@ def _pgd_in(norm_name: str, doc: str) -> Any:
     def attack(
         model: Any,
         batch: Mapping[str, Any],
-        budget: ImageBudget | None = None,
+        budget: PointBudget | None = None,
         *,
         steps: int | None = None,
         restarts: int = DEFAULT_RESTARTS,

@@ -6,14 +6,14 @@ import math
 
 import pytest
 
-from ma2t_pl.adversary import AdversaryConfig, PointBudget, default_budgets
-from ma2t_pl.adversary.config import (
-    FEATURE_EPS,
+from ma2t_pl.adversary import (
     REFERENCE_IMAGE_EPS,
-    default_step_size,
+    AdversaryConfig,
+    PointBudget,
     image_budget_from_paper,
+    make_norm,
 )
-from ma2t_pl.adversary.norms import L1, Linf
+from ma2t_pl.adversary.norms import L1, L2, Linf
 
 
 @pytest.mark.parametrize(
@@ -66,23 +66,22 @@ def test_plan_objective_needs_a_plan_loss(model):
         config.validate_for(model)
 
 
-def test_budgets_from_mappings_and_default_step_size():
+def test_budgets_from_mappings_and_the_papers_step_rule():
     config = AdversaryConfig(points={"img": {"norm": "l1", "eps": 2.0}}, steps=4)
     assert config.points["img"] == PointBudget("l1", 2.0)
-    assert config.norms()["img"] == L1(2.0, 0.5)
+    assert config.norms()["img"] == L1(2.0, 0.5)  # training: eps / steps
     explicit = AdversaryConfig(points={"a": PointBudget("linf", 0.1, step_size=0.05)})
     assert explicit.norms()["a"] == Linf(0.1, 0.05)
-    assert default_step_size(0.1, 5) == pytest.approx(0.02)
+    budget = PointBudget("l2", 1.0)
+    assert budget.make_norm(budget.step(10, "madry")) == L2(1.0, 0.25)  # 2.5 eps / K
 
 
-def test_paper_budget_conversion_and_model_defaults(model):
+def test_one_norm_factory_names_the_norm():
+    assert make_norm("l1", 2.0, 0.5, l1_sparsity=0.1) == L1(2.0, 0.5, sparsity=0.1)
+    with pytest.raises(ValueError, match="norm must be one of linf, l2, l1, got 'l3'"):
+        make_norm("l3", 1.0, 0.1)
+
+
+def test_paper_budget_conversion():
     assert image_budget_from_paper(0.8) == pytest.approx(0.8 / 255)
     assert image_budget_from_paper(8) == pytest.approx(REFERENCE_IMAGE_EPS)
-    uniad = default_budgets("uniad_mini", model.injection_points)
-    assert uniad["img"] == PointBudget("linf", 8 / 255)
-    assert {uniad[n].eps for n in ("track_motion", "track_plan", "motion_plan")} == {FEATURE_EPS}
-    vad = default_budgets("vad_mini", model.injection_points)
-    assert "img" not in vad  # the paper perturbs only VAD's vectorised representations
-    assert set(vad) == {"track_motion", "track_plan", "motion_plan"}
-    with pytest.raises(ValueError, match="model_name"):
-        default_budgets("uniad", model.injection_points)

@@ -5,11 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ma2t_pl.evaluation import ImageBudget, adaptive_attack, adaptive_config
+from ma2t_pl.adversary import PointBudget
+from ma2t_pl.evaluation import adaptive_attack, adaptive_config
 
 
 def test_adaptive_configs_match_the_paper(analytic_model):
-    budget = ImageBudget("linf", 8 / 255)
+    budget = PointBudget("linf", 8 / 255)
     objectives = {"module_wise": "total", "sub_loss": "sub_loss", "plan_targeted": "plan"}
     for kind, objective in objectives.items():
         paper = adaptive_config(analytic_model, kind, budget, step_rule="paper")

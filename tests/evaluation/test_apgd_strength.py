@@ -13,14 +13,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from ma2t_pl.adversary import PointBudget
 from ma2t_pl.evaluation.apgd import APGD_STEPS, apgd
-from ma2t_pl.evaluation.threat import ImageBudget
 from ma2t_pl.evaluation.white_box import pgd
 from ma2t_pl.models.uniad_mini import UniADMini
 from ma2t_pl.models.vad_mini import VADMini
 from tests.fake_batch import make_batch
 
-BUDGET = ImageBudget("linf", 8 / 255)
+BUDGET = PointBudget("linf", 8 / 255)
 
 
 def tiny(name: str) -> torch.nn.Module:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
+from ma2t_pl.adversary import PointBudget
 from ma2t_pl.adversary.norms import per_sample_norm
-from ma2t_pl.evaluation import ATTACKS, ImageBudget, default_image_eps, get_attack
+from ma2t_pl.evaluation import ATTACKS, default_image_eps, get_attack
 from ma2t_pl.evaluation.objectives import damage_evaluator
 from ma2t_pl.evaluation.threat import IMAGE_POINT
 
@@ -30,7 +31,7 @@ def test_attack_keeps_budget_and_range_and_raises_its_objective(
     norm = NORM_OF.get(name, "linf")
     eps = {"linf": 0.03, "l2": 0.5, "l1": 4.0}[norm]
     out = get_attack(name)(
-        analytic_model, analytic_batch, ImageBudget(norm, eps), seed=1, **FAST.get(name, {})
+        analytic_model, analytic_batch, PointBudget(norm, eps), seed=1, **FAST.get(name, {})
     )
     clean = analytic_batch["img"]
     assert out.adv_img.shape == clean.shape
@@ -74,9 +75,9 @@ def test_plan_objective_is_the_planning_loss_per_sample(analytic_model, analytic
 
 def test_attack_with_the_wrong_norm_is_refused(analytic_model, analytic_batch):
     with pytest.raises(ValueError, match="l2 norm"):
-        get_attack("pgd_l2")(analytic_model, analytic_batch, ImageBudget("linf", 0.1))
+        get_attack("pgd_l2")(analytic_model, analytic_batch, PointBudget("linf", 0.1))
     with pytest.raises(ValueError, match="APGD works in the linf or l2"):
-        get_attack("apgd_total")(analytic_model, analytic_batch, ImageBudget("l1", 1.0))
+        get_attack("apgd_total")(analytic_model, analytic_batch, PointBudget("l1", 1.0))
     with pytest.raises(KeyError, match="unknown attack 'cw'"):
         get_attack("cw")
 
@@ -89,7 +90,7 @@ def test_ensemble_is_the_per_sample_worst_of_its_members_and_of_pgd(
     from ma2t_pl.evaluation.square import square
     from ma2t_pl.evaluation.white_box import pgd
 
-    budget = ImageBudget(norm, {"linf": 0.03, "l2": 0.5}[norm])
+    budget = PointBudget(norm, {"linf": 0.03, "l2": 0.5}[norm])
     common = {"seed": 2, "weights": None}
     out = get_attack("autoattack")(
         analytic_model, analytic_batch, budget, steps=3, restarts=2, apgd_steps=4,

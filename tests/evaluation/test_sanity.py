@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ma2t_pl.adversary import PointBudget
 from ma2t_pl.evaluation.attacks import ATTACKS
 from ma2t_pl.evaluation.sanity import (
     UNBOUNDED_FACTOR,
@@ -14,7 +15,7 @@ from ma2t_pl.evaluation.sanity import (
     transfer_checks,
     unbounded_check,
 )
-from ma2t_pl.evaluation.threat import AttackOutput, ImageBudget
+from ma2t_pl.evaluation.threat import AttackOutput, default_image_budget
 
 
 def no_noise_attack(model, batch, budget=None, **kwargs) -> AttackOutput:
@@ -44,10 +45,10 @@ def test_batch_checks_pass_on_a_working_attack(analytic_model, analytic_batch):
 def test_pgd_weaker_than_fgsm_is_flagged(analytic_model, analytic_batch):
     """A broken PGD that uses a quarter of the budget cannot match FGSM's full step on the nearly
     linear analytic objective; the check must say so."""
-    eps = ImageBudget.default("linf", analytic_batch["img"]).eps
+    eps = default_image_budget("linf", analytic_batch["img"]).eps
 
     def weak_pgd(model, batch, **kwargs):
-        return ATTACKS["pgd_linf"](model, batch, ImageBudget("linf", eps / 4), **kwargs)
+        return ATTACKS["pgd_linf"](model, batch, PointBudget("linf", eps / 4), **kwargs)
 
     (vs_fgsm, vs_random) = comparison_checks(analytic_model, analytic_batch, pgd=weak_pgd, steps=3)
     assert vs_fgsm.values["pgd"] < vs_fgsm.values["other"]

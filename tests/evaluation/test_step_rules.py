@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+from ma2t_pl.adversary import PointBudget
 from ma2t_pl.adversary.norms import Linf
 from ma2t_pl.evaluation.apgd import apgd_ascent, checkpoints
 from ma2t_pl.evaluation.objectives import Damage
 from ma2t_pl.evaluation.square import square_fraction
-from ma2t_pl.evaluation.threat import ImageBudget
 from ma2t_pl.evaluation.white_box import ascend
 from tests.evaluation.conftest import Recorder
 
@@ -67,7 +67,7 @@ def test_apgd_steps_momentum_and_halving_match_the_hand_sequence():
     worst, evaluations = apgd_ascent(
         rec,
         clean,
-        ImageBudget("linf", 0.4),
+        PointBudget("linf", 0.4),
         steps=5,
         restarts=1,
         seed=0,
@@ -91,7 +91,7 @@ def test_apgd_halves_only_the_samples_that_stall():
     apgd_ascent(
         rec,
         clean,
-        ImageBudget("linf", 0.4),
+        PointBudget("linf", 0.4),
         steps=5,
         restarts=1,
         seed=0,
@@ -133,7 +133,7 @@ def test_square_schedule_halves_p_at_the_papers_query_counts():
 
 
 def test_step_rules_madry_and_the_papers():
-    from ma2t_pl.evaluation.white_box import default_steps, step_size
+    from ma2t_pl.adversary.schedules import default_steps, step_size
 
     assert default_steps("madry") == 10 and default_steps("paper") == 5
     assert step_size(8 / 255, 10, "madry") == pytest.approx(2 / 255)  # Madry: 2.5 eps / K
@@ -148,7 +148,7 @@ def test_pgd_steps_follow_its_rule(rule, factor, analytic_model, analytic_batch)
     from ma2t_pl.evaluation.white_box import pgd
 
     eps, steps = 0.04, 4
-    out = pgd(analytic_model, analytic_batch, ImageBudget("linf", eps), steps=steps, restarts=1,
+    out = pgd(analytic_model, analytic_batch, PointBudget("linf", eps), steps=steps, restarts=1,
               step_rule=rule, seed=0)  # fmt: skip
     evaluate = damage_evaluator(analytic_model, analytic_batch, "total")
     worst, _ = ascend(evaluate, analytic_batch["img"], Linf(eps, factor * eps / steps), steps, 1,
@@ -157,7 +157,7 @@ def test_pgd_steps_follow_its_rule(rule, factor, analytic_model, analytic_batch)
 
 
 def test_training_keeps_the_papers_step_rule():
-    from ma2t_pl.adversary.config import AdversaryConfig, PointBudget
+    from ma2t_pl.adversary import AdversaryConfig
 
     config = AdversaryConfig(points={"img": PointBudget("linf", 0.05)}, steps=5)
     assert config.norms()["img"].step_size == pytest.approx(0.05 / 5)
