@@ -37,9 +37,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.budget import PointBudget
-from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
+from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
@@ -48,6 +47,7 @@ from ma2t_pl.evaluation.threat import (
     clean_images,
     clip_to_pixels,
     resolve_budget,
+    run_image_attack,
 )
 from ma2t_pl.randomness import seeded
 
@@ -157,19 +157,9 @@ def apgd(
 ) -> AttackOutput:
     """APGD on ``objective`` in the budget's norm (l-inf by default)."""
     check_counts(steps, restarts)
-    clean = clean_images(dict(batch))
-    budget = resolve_budget(budget, clean, None)
-    with attack_mode(model):
-        evaluate = damage_evaluator(model, batch, objective, weights)
-        clean_damage = evaluate(None, False)
-        worst, evaluations = apgd_ascent(
-            evaluate, clean, budget, steps, restarts, seed, clean_damage
-        )
-    return AttackOutput(
-        adv_img=clean + worst.noise[IMAGE_POINT],
-        damage=worst.value,
-        clean_damage=clean_damage.value,
-        plan_l2=worst.plan_l2,
-        objective=objective,
-        forwards=(evaluations + 1) * clean.shape[0],
-    )
+    budget = resolve_budget(budget, clean_images(dict(batch)), None)
+
+    def search(evaluate: Evaluate, clean: Tensor, clean_damage: Damage) -> tuple[Worst, int]:
+        return apgd_ascent(evaluate, clean, budget, steps, restarts, seed, clean_damage)
+
+    return run_image_attack(model, batch, objective, weights, search)

@@ -47,24 +47,12 @@ def _apgd_on(fixed: ObjectiveName) -> Attack:
         batch: Mapping[str, Any],
         budget: PointBudget | None = None,
         *,
-        steps: int = APGD_STEPS,
-        restarts: int = APGD_RESTARTS,
         objective: ObjectiveName = fixed,
-        weights: Mapping[str, float] | None = None,
-        seed: int = 0,
+        **options: Any,
     ) -> AttackOutput:
         if objective != fixed:
             raise ValueError(f"apgd_{fixed} attacks the {fixed!r} objective, got {objective!r}")
-        return apgd(
-            model,
-            batch,
-            budget,
-            steps=steps,
-            restarts=restarts,
-            objective=fixed,
-            weights=weights,
-            seed=seed,
-        )
+        return apgd(model, batch, budget, objective=fixed, **options)
 
     attack.__name__ = f"apgd_{fixed}"
     attack.__doc__ = f"APGD on the {fixed!r} objective."

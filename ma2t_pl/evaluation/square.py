@@ -19,9 +19,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.budget import PointBudget
-from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
+from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
@@ -30,6 +29,7 @@ from ma2t_pl.evaluation.threat import (
     clean_images,
     clip_to_pixels,
     resolve_budget,
+    run_image_attack,
 )
 from ma2t_pl.randomness import generator
 
@@ -108,19 +108,9 @@ def square(
     seed: int = 0,
 ) -> AttackOutput:
     """Square in l-inf; ``steps`` is the query budget per restart."""
-    clean = clean_images(dict(batch))
-    budget = resolve_budget(budget, clean, "linf")
-    with attack_mode(model), torch.no_grad():
-        evaluate = damage_evaluator(model, batch, objective, weights)
-        clean_damage = evaluate(None, False)
-        worst, evaluations = square_search(
-            evaluate, clean, budget.eps, steps, restarts, seed, clean_damage
-        )
-    return AttackOutput(
-        adv_img=clean + worst.noise[IMAGE_POINT],
-        damage=worst.value,
-        clean_damage=clean_damage.value,
-        plan_l2=worst.plan_l2,
-        objective=objective,
-        forwards=(evaluations + 1) * clean.shape[0],
-    )
+    budget = resolve_budget(budget, clean_images(dict(batch)), "linf")
+
+    def search(evaluate: Evaluate, clean: Tensor, clean_damage: Damage) -> tuple[Worst, int]:
+        return square_search(evaluate, clean, budget.eps, steps, restarts, seed, clean_damage)
+
+    return run_image_attack(model, batch, objective, weights, search, gradients=False)

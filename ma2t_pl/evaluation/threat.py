@@ -21,13 +21,19 @@ together).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
+import torch
 from torch import Tensor
 
+from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.budget import REFERENCE_IMAGE_EPS, PointBudget
 from ma2t_pl.adversary.norms import NORM_NAMES, NormName
 from ma2t_pl.adversary.pgd import clip_to_range
+from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
+from ma2t_pl.evaluation.selection import Worst
 
 IMAGE_POINT = "img"
 """The injection point every image attack perturbs (both mini models declare it)."""
@@ -100,6 +106,37 @@ class AttackOutput:
     plan_l2: Tensor
     objective: str
     forwards: int
+
+
+Search = Callable[[Evaluate, Tensor, Damage], tuple[Worst, int]]
+"""``search(evaluate, clean images, clean damage) -> (per-sample worst, evaluations)``."""
+
+
+def run_image_attack(
+    model: Any,
+    batch: Mapping[str, Any],
+    objective: ObjectiveName,
+    weights: Mapping[str, float] | None,
+    search: Search,
+    gradients: bool = True,
+) -> AttackOutput:
+    """Run ``search`` on the images in attack mode, the clean images its first candidate.
+
+    ``gradients=False`` runs it under ``no_grad`` (a query-only search).
+    """
+    clean = clean_images(dict(batch))
+    with attack_mode(model), torch.set_grad_enabled(gradients):
+        evaluate = damage_evaluator(model, batch, objective, weights)
+        clean_damage = evaluate(None, False)
+        worst, evaluations = search(evaluate, clean, clean_damage)
+    return AttackOutput(
+        adv_img=clean + worst.noise[IMAGE_POINT],
+        damage=worst.value,
+        clean_damage=clean_damage.value.detach(),
+        plan_l2=worst.plan_l2,
+        objective=objective,
+        forwards=(evaluations + 1) * clean.shape[0],
+    )
 
 
 def clip_to_pixels(delta: Tensor, clean: Tensor) -> Tensor:

@@ -28,7 +28,6 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ma2t_pl.adversary.attack_mode import attack_mode
 from ma2t_pl.adversary.budget import PointBudget
 from ma2t_pl.adversary.norms import Norm
 from ma2t_pl.adversary.pgd import Forward, projected_ascent
@@ -39,7 +38,7 @@ from ma2t_pl.adversary.schedules import (
     default_steps,
     step_size,
 )
-from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName, damage_evaluator
+from ma2t_pl.evaluation.objectives import Damage, Evaluate, ObjectiveName
 from ma2t_pl.evaluation.selection import Worst
 from ma2t_pl.evaluation.threat import (
     IMAGE_POINT,
@@ -49,6 +48,7 @@ from ma2t_pl.evaluation.threat import (
     clean_images,
     clip_to_pixels,
     resolve_budget,
+    run_image_attack,
 )
 from ma2t_pl.randomness import seeded
 
@@ -109,20 +109,10 @@ def _run(
     weights: Mapping[str, float] | None,
     **ascent: Any,
 ) -> AttackOutput:
-    clean = clean_images(dict(batch))
-    size = clean.shape[0]
-    with attack_mode(model):
-        evaluate = damage_evaluator(model, batch, objective, weights)
-        clean_damage = evaluate(None, False)
-        worst, evaluations = ascend(evaluate, clean, clean_damage=clean_damage, **ascent)
-    return AttackOutput(
-        adv_img=clean + worst.noise[IMAGE_POINT],
-        damage=worst.value,
-        clean_damage=clean_damage.value.detach(),
-        plan_l2=worst.plan_l2,
-        objective=objective,
-        forwards=(evaluations + 1) * size,
-    )
+    def search(evaluate: Evaluate, clean: Tensor, clean_damage: Damage) -> tuple[Worst, int]:
+        return ascend(evaluate, clean, clean_damage=clean_damage, **ascent)
+
+    return run_image_attack(model, batch, objective, weights, search)
 
 
 def fgsm(
@@ -218,29 +208,10 @@ def pgd(
 
 def _pgd_in(norm_name: str, doc: str) -> Any:
     def attack(
-        model: Any,
-        batch: Mapping[str, Any],
-        budget: PointBudget | None = None,
-        *,
-        steps: int | None = None,
-        restarts: int = DEFAULT_RESTARTS,
-        objective: ObjectiveName = "total",
-        weights: Mapping[str, float] | None = None,
-        seed: int = 0,
-        step_rule: StepRule = DEFAULT_STEP_RULE,
+        model: Any, batch: Mapping[str, Any], budget: PointBudget | None = None, **options: Any
     ) -> AttackOutput:
         budget = resolve_budget(budget, clean_images(dict(batch)), norm_name)
-        return pgd(
-            model,
-            batch,
-            budget,
-            steps=steps,
-            restarts=restarts,
-            objective=objective,
-            weights=weights,
-            seed=seed,
-            step_rule=step_rule,
-        )
+        return pgd(model, batch, budget, **options)
 
     attack.__name__ = f"pgd_{norm_name}"
     attack.__doc__ = doc
