@@ -3,23 +3,29 @@
 A Lightning checkpoint of :class:`~ma2t_pl.lightning_module.DrivingModule` stores the model's
 class path under ``MODEL_CLASS_KEY`` and its weights under ``state_dict`` with the ``model.``
 prefix. Nothing in it is a pickled object, so it loads without executing code.
+:func:`load_model` builds the model of a checkpoint from its recorded (or a configured) class.
 """
 
 from __future__ import annotations
 
+import importlib
 import pickle
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from ma2t_pl.injection import EndToEndModel
+
 MODEL_CLASS_KEY = "ma2t_model_class"
 _PREFIX = "model."
 
 
 def class_path(obj: object) -> str:
-    cls = type(obj)
+    """``module.QualName`` of a class, or of an object's class: what configs and checkpoints name."""
+    cls = obj if isinstance(obj, type) else type(obj)
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
@@ -74,3 +80,35 @@ def load_model_weights(model: nn.Module, path: Path) -> None:
             f"other shapes {wrong_shape[:5]} (another architecture or model size?)"
         )
     model.load_state_dict(weights)
+
+
+def import_class(class_path: str) -> type:
+    module_name, _, name = class_path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise ValueError(f"model class {class_path!r} cannot be imported ({err})") from err
+    if not (isinstance(cls, type) and issubclass(cls, EndToEndModel)):
+        raise ValueError(f"model class {class_path!r} is not an ma2t_pl EndToEndModel")
+    return cls
+
+
+def load_model(
+    checkpoint: Path, class_path: str | None = None, init_args: Mapping[str, Any] | None = None
+) -> EndToEndModel:
+    """The model of a :class:`DrivingModule` checkpoint, in eval mode.
+
+    ``class_path`` (with ``init_args``) builds it as a config's ``model.model`` section does;
+    without it the class recorded in the checkpoint is built with its default arguments.
+    """
+    checkpoint = Path(checkpoint)
+    if class_path is None:
+        class_path = load_checkpoint(checkpoint).get(MODEL_CLASS_KEY)
+        if class_path is None:
+            raise ValueError(
+                f"checkpoint {checkpoint} records no model class ({MODEL_CLASS_KEY!r}): "
+                "give --config or --model"
+            )
+    model = import_class(class_path)(**dict(init_args or {}))
+    load_model_weights(model, checkpoint)
+    return model.eval()

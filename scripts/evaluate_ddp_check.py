@@ -40,15 +40,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from datamodules.datamodule import NuScenesDataModule  # noqa: E402
-from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path  # noqa: E402
-from ma2t_pl.evaluation.runner import (  # noqa: E402
-    AttackSettings,
-    EvaluationRun,
-    evaluate,
-    evaluate_model,
-    load_model,
-    parse_attacks,
+from ma2t_pl.checkpoints import (  # noqa: E402
+    MODEL_CLASS_KEY,
+    class_path,
+    load_model,  # noqa: E402
 )
+from ma2t_pl.evaluation.runner import evaluate, evaluate_model  # noqa: E402
+from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks  # noqa: E402
+from ma2t_pl.evaluation.trainer import EvaluationRun  # noqa: E402
 from ma2t_pl.models.uniad_mini import UniADMini  # noqa: E402
 
 TINY_MODEL: dict[str, Any] = {

@@ -18,14 +18,12 @@ import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
 from ma2t_pl.adversary.schedules import STEP_RULES
+from ma2t_pl.evaluation.naming import unique_names
 from ma2t_pl.evaluation.objectives import OBJECTIVES
-from ma2t_pl.evaluation.runner import (
-    AttackSettings,
-    EvaluationRun,
-    evaluate,
-    parse_attacks,
-    unique_names,
-)
+from ma2t_pl.evaluation.report import write_report, write_tables
+from ma2t_pl.evaluation.runner import evaluate
+from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
+from ma2t_pl.evaluation.trainer import EvaluationRun
 
 DEFAULT_ATTACKS = "clean,fgsm,mifgsm,pgd_linf,pgd_l2,pgd_l1,autoattack"
 DATA_OPTIONS = (
@@ -134,7 +132,6 @@ def evaluate_main(args: list[str]) -> dict[str, Any]:
     parser = evaluate_parser()
     ns = parser.parse_args(args)
     from datamodules.datamodule import NuScenesDataModule
-    from ma2t_pl.evaluation.report import write_tables
 
     try:
         specs = parse_attacks(ns.attacks, ns.adaptive, ns.corruptions)
@@ -204,8 +201,6 @@ def report_main(args: list[str]) -> list[Path]:
         "--runs", type=Path, nargs="*", default=(), help="TensorBoard run folders (DWAA, losses)"
     )
     ns = parser.parse_args(args)
-    from ma2t_pl.evaluation.report import write_report
-
     out = ns.out or ns.results[0].parent
     written = write_report(ns.results, out, list(ns.runs))
     print("wrote " + ", ".join(str(p) for p in written))

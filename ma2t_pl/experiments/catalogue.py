@@ -30,7 +30,7 @@ from pathlib import Path
 
 import yaml
 
-from ma2t_pl.evaluation.runner import parse_attacks
+from ma2t_pl.evaluation.specs import parse_attacks
 from ma2t_pl.experiments.jobs import CONFIGS, EvalJob, Job, TrainJob, TransferJob
 from ma2t_pl.experiments.presets import Preset, Schedule
 

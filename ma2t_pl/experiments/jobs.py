@@ -29,6 +29,11 @@ from typing import Any
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
+from ma2t_pl.checkpoints import load_model
+from ma2t_pl.evaluation.report import write_tables
+from ma2t_pl.evaluation.runner import evaluate, transfer_attacks
+from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
+from ma2t_pl.evaluation.trainer import EvaluationRun
 from ma2t_pl.experiments.presets import Preset, Schedule
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -254,9 +259,6 @@ class EvalJob:
         return {job_of(ref) for ref in self.checkpoints.values()}
 
     def run(self, ws: Workspace) -> dict[str, Any]:
-        from ma2t_pl.evaluation.report import write_tables
-        from ma2t_pl.evaluation.runner import evaluate, parse_attacks
-
         out = ws.evals / self.name
         out.mkdir(parents=True, exist_ok=True)
         class_path, init_args = ws.model_section(self.model)
@@ -305,9 +307,6 @@ class TransferJob:
         return {job_of(ref) for ref in refs}
 
     def run(self, ws: Workspace) -> dict[str, Any]:
-        from ma2t_pl.evaluation.report import write_tables
-        from ma2t_pl.evaluation.runner import load_model, parse_attacks, transfer_attacks
-
         out = ws.evals / self.name
         specs = [s for s in parse_attacks(self.attacks) if s.kind == "image"]
         if not specs:
@@ -357,9 +356,7 @@ class TransferJob:
         return results
 
 
-def attack_settings(preset: Preset, seed: int) -> Any:
-    from ma2t_pl.evaluation.runner import AttackSettings
-
+def attack_settings(preset: Preset, seed: int) -> AttackSettings:
     return AttackSettings(
         steps=preset.attack_steps,
         restarts=preset.attack_restarts,
@@ -370,9 +367,7 @@ def attack_settings(preset: Preset, seed: int) -> Any:
     )
 
 
-def evaluation_run(ws: Workspace) -> Any:
-    from ma2t_pl.evaluation.runner import EvaluationRun
-
+def evaluation_run(ws: Workspace) -> EvaluationRun:
     return EvaluationRun(
         limit_batches=ws.preset.eval_batches,
         accelerator=ws.accelerator,

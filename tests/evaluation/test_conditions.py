@@ -15,7 +15,9 @@ from ma2t_pl.evaluation.conditions import (
     grey_images,
     shuffle_donors,
 )
-from ma2t_pl.evaluation.runner import AttackedEvaluation, AttackSettings, parse_attacks, perturb
+from ma2t_pl.evaluation.lightning_module import AttackedEvaluation
+from ma2t_pl.evaluation.perturb import perturb
+from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
 from tests.evaluation.conftest import AnalyticModel
 from tests.fake_batch import make_batch
 

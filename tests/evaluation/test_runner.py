@@ -7,16 +7,11 @@ import torch
 from lightning.pytorch import Trainer
 from torch.utils.data import DataLoader
 
-from ma2t_pl.evaluation.runner import (
-    AttackedEvaluation,
-    AttackSettings,
-    EvaluationRun,
-    batch_seed,
-    image_attack_kwargs,
-    parse_attacks,
-    run_name,
-    unique_names,
-)
+from ma2t_pl.evaluation.lightning_module import AttackedEvaluation
+from ma2t_pl.evaluation.naming import run_name, unique_names
+from ma2t_pl.evaluation.perturb import batch_seed
+from ma2t_pl.evaluation.specs import AttackSettings, image_attack_kwargs, parse_attacks
+from ma2t_pl.evaluation.trainer import EvaluationRun
 from tests.evaluation.conftest import AnalyticModel
 from tests.fake_batch import make_batch
 

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from ma2t_pl.evaluation.attacks import ATTACKS
-from ma2t_pl.evaluation.runner import AttackSettings, AttackSpec, perturb
+from ma2t_pl.evaluation.perturb import perturb
+from ma2t_pl.evaluation.specs import AttackSettings, AttackSpec
 from ma2t_pl.evaluation.transfer import PerturbationStore, strongest
 
 
