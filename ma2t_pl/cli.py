@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import dis
-import functools
 import json
 import os
 import sys
@@ -39,6 +38,8 @@ SUBCOMMANDS = {
     "closed-loop": "drive routes of the synthetic world, scored as Bench2Drive (table.md, GIF)",
     "attack": "learn a universal camera perturbation on a surrogate checkpoint (attack uap)",
 }
+# Each command's module is imported when the command runs: Lightning and torch take seconds to
+# import, which ``ma2t --help`` and the light tools need not wait for.
 DEBUG_ENV = "MA2T_DEBUG"
 # Exception types the project raises, with a message for the user, when it checks its input.
 USER_ERROR_TYPES = (
@@ -55,68 +56,12 @@ _PROJECT_DIRS = tuple(
     str(Path(__file__).resolve().parents[1] / name) + os.sep
     for name in ("ma2t_pl", "datamodules", "callbacks")
 )
-_CKPT_NAMES = ("last", "best", "hpc")  # --ckpt_path values Lightning resolves itself
-
-
-@functools.cache
-def cli_class() -> type[LightningCLI]:
-    """``MA2TCLI``, the LightningCLI of ``ma2t fit|validate|test|predict``, made on first use:
-    importing Lightning takes seconds, which ``ma2t --help`` and the tools need not wait for."""
-    from lightning.pytorch.cli import LightningCLI
-
-    class MA2TCLI(LightningCLI):
-        """LightningCLI whose checkpoints are always read with ``weights_only=True``."""
-
-        def parse_arguments(self, parser: Any, args: Any) -> None:
-            # main() always passes the argument list, the console script's included, so
-            # Lightning's warning about args beside sys.argv would print on every command.
-            self.config = parser.parse_args(args)
-
-        def _parse_ckpt_path(self) -> None:
-            # Lightning reads --ckpt_path here for its hyperparameters; a truncated or foreign
-            # file would end in a deserialiser's traceback, so the failure is diagnosed again by
-            # the project's reader, whose error names the file (the file is read once if sound)
-            try:
-                super()._parse_ckpt_path()
-            except Exception:
-                ckpt = self.config[self.config.subcommand].get("ckpt_path")
-                if isinstance(ckpt, str) and Path(ckpt).is_file():
-                    from ma2t_pl.checkpoints import load_checkpoint
-
-                    load_checkpoint(Path(ckpt))
-                raise
-
-        def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
-            kwargs = super()._prepare_subcommand_kwargs(subcommand)
-            if "weights_only" in kwargs and kwargs["weights_only"] is None:
-                kwargs["weights_only"] = True
-            ckpt = kwargs.get("ckpt_path")
-            if (
-                isinstance(ckpt, str)
-                and ckpt not in _CKPT_NAMES
-                and not ckpt.startswith("registry")
-                and "://" not in ckpt
-                and not Path(ckpt).is_file()
-            ):
-                raise FileNotFoundError(f"--ckpt_path {ckpt}: no such checkpoint file")
-            return kwargs
-
-    return MA2TCLI
 
 
 def lightning_main(args: list[str]) -> LightningCLI:
-    from datamodules.datamodule import NuScenesDataModule
-    from ma2t_pl.lightning_module import DrivingModule
+    from ma2t_pl.lightning_cli import lightning_main as run
 
-    return cli_class()(
-        DrivingModule,
-        NuScenesDataModule,
-        args=args,
-        save_config_kwargs={"overwrite": True},
-        # deterministic algorithms where torch has them (warn where it has none): with the seed,
-        # the same command trains the same weights (tests/test_reproducible.py)
-        trainer_defaults={"inference_mode": False, "deterministic": "warn"},
-    )
+    return run(args)
 
 
 def data_main(args: list[str]) -> None:
@@ -219,8 +164,6 @@ def baselines_main(args: list[str]) -> dict[str, float]:
         "evaluation limited to its first N / batch-size batches; default: the whole split)",
     )
     ns = parser.parse_args(args)
-
-    import json
 
     from datamodules.datamodule import NuScenesDataModule
     from ma2t_pl.baselines import BLIND_MAX_STEPS, baseline_report

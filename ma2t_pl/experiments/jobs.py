@@ -35,6 +35,7 @@ from ma2t_pl.evaluation.runner import evaluate, transfer_attacks
 from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
 from ma2t_pl.evaluation.trainer import EvaluationRun
 from ma2t_pl.experiments.presets import Preset, Schedule
+from ma2t_pl.lightning_cli import lightning_main
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 METHODS: tuple[str, ...] = ("vanilla", "ma2t", "fat", "p1", "p2", "pinf")
@@ -207,8 +208,6 @@ class TrainJob:
         return cfg
 
     def run(self, ws: Workspace) -> dict[str, Any]:
-        from ma2t_pl.cli import lightning_main
-
         config_path = ws.root / "configs" / f"{self.name}.yaml"
         config_path.parent.mkdir(parents=True, exist_ok=True)
         if rank_zero_only.rank == 0:
