@@ -4,7 +4,7 @@ A step is what ``DrivingModule.training_step`` does plus the backward pass and t
 step: for the adversarial methods the PGD inner loop (``pgd_attack`` under ``attack_mode``), the
 forward on the final noise, the optional clean-loss mix, then ``backward`` and AdamW. The
 settings of each method (points, budgets, steps, clean-loss weight) are read from
-``configs/<method>_<model>.yaml``, so MA2T is K=5 steps on all five points. Every method
+``ma2t_pl/configs/<method>_<model>.yaml``, so MA2T is K=5 steps on all five points. Every method
 trains its own copy of the same starting weights, and the steps are interleaved: each of
 ``--repeats`` rounds (after ``--warmup`` rounds) runs every method in turn, one untimed step
 then one timed step, and a method's time is its median over the rounds. A slow spell of the
@@ -41,28 +41,26 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.generate import generate_dataroot
 from datamodules.spec import DEFAULT_IMAGE_SIZE
 from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
 from ma2t_pl.checkpoints import load_model_weights
+from ma2t_pl.config_files import load_config
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.models import UniADMini, VADMini
 from ma2t_pl.models.registry import parse_model_args
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 METHODS = ("clean", "ma2t", "fat", "p1", "p2", "pinf")
 MODELS: dict[str, Callable[[], EndToEndModel]] = {"uniad_mini": UniADMini, "vad_mini": VADMini}
 
 
 def method_settings(method: str, model: str) -> tuple[AdversaryConfig | None, float]:
-    """The adversary and clean-loss weight of ``configs/<method>_<model>.yaml``."""
+    """The adversary and clean-loss weight of the shipped ``<method>_<model>.yaml``."""
     if method == "clean":
         return None, 0.0
-    path = CONFIGS / f"{method}_{model}.yaml"
-    section = yaml.safe_load(path.read_text())["model"]
+    section = load_config(f"{method}_{model}")["model"]
     return AdversaryConfig(**section["adversary"]), float(section.get("clean_loss_weight", 0.0))
 
 

@@ -28,10 +28,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
+from ma2t_pl.config_files import load_config
 from ma2t_pl.evaluation.specs import parse_attacks
-from ma2t_pl.experiments.jobs import CONFIGS, EvalJob, Job, TrainJob, TransferJob
+from ma2t_pl.experiments.jobs import EvalJob, Job, TrainJob, TransferJob
 from ma2t_pl.experiments.presets import Preset, Schedule
 
 WHITE_BOX = "clean,fgsm,mifgsm,pgd_l1,pgd_l2,pgd_linf,autoattack"
@@ -134,14 +133,14 @@ def finetune_job(
 
 
 def ma2t_points(model: str) -> dict[str, dict]:
-    """The default MA2T budgets of ``model``, from ``configs/ma2t_<model>.yaml``."""
-    cfg = yaml.safe_load((CONFIGS / f"ma2t_{model}.yaml").read_text())
+    """The default MA2T budgets of ``model``, from the shipped ``ma2t_<model>.yaml``."""
+    cfg = load_config(f"ma2t_{model}")
     return {k: dict(v) for k, v in cfg["model"]["adversary"]["points"].items()}
 
 
 def finetune_optimizer(model: str) -> dict[str, float]:
-    """``lr``, ``weight_decay`` and ``warmup_steps`` of ``configs/ma2t_<model>.yaml``."""
-    cfg = yaml.safe_load((CONFIGS / f"ma2t_{model}.yaml").read_text())["model"]
+    """``lr``, ``weight_decay`` and ``warmup_steps`` of the shipped ``ma2t_<model>.yaml``."""
+    cfg = load_config(f"ma2t_{model}")["model"]
     return {k: cfg[k] for k in ("lr", "weight_decay", "warmup_steps")}
 
 

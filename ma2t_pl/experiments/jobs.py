@@ -5,7 +5,7 @@ Every step writes its result file last and atomically (``done.json`` of a traini
 the experiment skips it. A training run killed half way resumes from its ``last.ckpt``.
 
 Training goes through the project's own ``ma2t fit``: the step writes a complete LightningCLI
-config (the method's file from ``configs/`` with the preset's data, schedule and paths filled
+config (the method's shipped file, ``ma2t_pl/configs/``, with the preset's data, schedule and paths filled
 in) to ``<out>/configs/<job>.yaml`` and runs ``ma2t fit --config`` on it, so any run of an
 experiment can be repeated or moved to a cluster on its own with that one file. Under DDP (e.g.
 ``srun`` with several tasks) every rank runs every step; only rank 0 writes result files, and
@@ -24,12 +24,13 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
 from ma2t_pl.checkpoints import load_model
+from ma2t_pl.config_files import config_file
 from ma2t_pl.evaluation.report import write_tables
 from ma2t_pl.evaluation.runner import evaluate, transfer_attacks
 from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
@@ -37,7 +38,9 @@ from ma2t_pl.evaluation.trainer import EvaluationRun
 from ma2t_pl.experiments.presets import Preset, Schedule
 from ma2t_pl.lightning_cli import lightning_main
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
+
 METHODS: tuple[str, ...] = ("vanilla", "ma2t", "fat", "p1", "p2", "pinf")
 
 
@@ -144,10 +147,11 @@ class TrainJob:
     optimizer: Mapping[str, Any] = field(default_factory=dict)
 
     @property
-    def base_config(self) -> Path:
+    def base_config(self) -> Traversable:
+        """The method's shipped config for the model (:mod:`ma2t_pl.config_files`)."""
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; known: {', '.join(METHODS)}")
-        return CONFIGS / f"{self.method}_{self.model}.yaml"
+        return config_file(f"{self.method}_{self.model}")
 
     def done_file(self, ws: Workspace) -> Path:
         return ws.runs / self.name / "done.json"
