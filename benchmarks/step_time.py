@@ -1,8 +1,9 @@
 """Time of one training step, clean vs MA2T vs each baseline, on the same batch.
 
-A step is what ``DrivingModule.training_step`` does plus the backward pass and the optimizer
-step: for the adversarial methods the PGD inner loop (``pgd_attack`` under ``attack_mode``), the
-forward on the final noise, the optional clean-loss mix, then ``backward`` and AdamW. The
+A step is what ``DrivingModule.training_step`` does (the same function,
+:func:`ma2t_pl.training_step.step_losses`) plus the backward pass and the optimizer step: for
+the adversarial methods the PGD inner loop, the forward on the final noise, the optional
+clean-loss mix, then ``backward`` and AdamW. The
 settings of each method (points, budgets, steps, clean-loss weight) are read from
 ``ma2t_pl/configs/<method>_<model>.yaml``, so MA2T is K=5 steps on all five points. Every method
 trains its own copy of the same starting weights, and the steps are interleaved: each of
@@ -41,19 +42,20 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from studies.model_args import parse_model_args
 
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.generate import generate_dataroot
 from datamodules.spec import DEFAULT_IMAGE_SIZE
 from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
+from ma2t_pl.adversary.objectives import weighted_total
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.config_files import load_config
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
-from ma2t_pl.models import UniADMini, VADMini
-from ma2t_pl.models.registry import parse_model_args
+from ma2t_pl.models.registry import MODELS
+from ma2t_pl.training_step import step_losses
 
 METHODS = ("clean", "ma2t", "fat", "p1", "p2", "pinf")
-MODELS: dict[str, Callable[[], EndToEndModel]] = {"uniad_mini": UniADMini, "vad_mini": VADMini}
 
 
 def method_settings(method: str, model: str) -> tuple[AdversaryConfig | None, float]:
@@ -62,10 +64,6 @@ def method_settings(method: str, model: str) -> tuple[AdversaryConfig | None, fl
         return None, 0.0
     section = load_config(f"{method}_{model}")["model"]
     return AdversaryConfig(**section["adversary"]), float(section.get("clean_loss_weight", 0.0))
-
-
-def weighted(losses: dict[str, torch.Tensor], weights: dict[str, float]) -> torch.Tensor:
-    return sum(weights[name] * losses[name] for name in weights)
 
 
 def autocast(device: torch.device, bf16: bool) -> contextlib.AbstractContextManager:
@@ -82,20 +80,11 @@ def train_step(
     clean_weight: float,
     bf16: bool,
 ) -> None:
+    """``DrivingModule.training_step``'s losses (:func:`step_losses`), backward, AdamW step."""
     weights = dict.fromkeys(model.module_names, 1.0)
-    device = batch["img"].device
     optimizer.zero_grad(set_to_none=True)
-    with autocast(device, bf16):
-        if adversary is None:
-            total = weighted(model(batch).losses, weights)
-        else:
-            with attack_mode(model, adversary.bn_mode):
-                attack = pgd_attack(model, batch, adversary, weights)
-            noise = NoiseInjector(set(attack.noise), attack.noise, requires_grad=False)
-            total = weighted(model(batch, noise=noise).losses, weights)
-            if clean_weight > 0:
-                clean = weighted(model(batch).losses, weights)
-                total = (1 - clean_weight) * total + clean_weight * clean
+    with autocast(batch["img"].device, bf16):
+        total = step_losses(model, batch, weights, adversary, clean_weight).total
     total.backward()
     optimizer.step()
 
@@ -119,8 +108,8 @@ def attack_strength(
         attack = pgd_attack(model, batch, adversary, weights)
         with torch.no_grad():
             noise = NoiseInjector(set(attack.noise), attack.noise, requires_grad=False)
-            adv = float(weighted(model(batch, noise=noise).losses, weights))
-            clean = float(weighted(model(batch).losses, weights))
+            adv = float(weighted_total(model(batch, noise=noise).losses, weights))
+            clean = float(weighted_total(model(batch).losses, weights))
     return adv - clean
 
 

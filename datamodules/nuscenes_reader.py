@@ -224,6 +224,21 @@ class CameraInput:
     size: tuple[int, int]  # stored (width, height)
 
 
+def read_table(table_dir: Path, name: str) -> list[Any]:
+    """The records of one table file; DatasetFormatError if it is missing, not JSON or not a
+    list (the records themselves are checked by :class:`NuScenesTables`)."""
+    path = Path(table_dir) / f"{name}.json"
+    if not path.is_file():
+        raise DatasetFormatError(f"missing nuScenes table {str(path)!r}")
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetFormatError(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(rows, list):
+        raise DatasetFormatError(f"{path}: expected a JSON list of records")
+    return rows
+
+
 class NuScenesTables:
     """The validated tables of one dataroot and version, with token indices and scene order."""
 
@@ -262,14 +277,7 @@ class NuScenesTables:
 
     def _load_table(self, name: str) -> list[dict]:
         path = self.table_dir / f"{name}.json"
-        if not path.is_file():
-            raise DatasetFormatError(f"missing nuScenes table {str(path)!r}")
-        try:
-            rows = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise DatasetFormatError(f"{path}: not valid JSON ({err})") from err
-        if not isinstance(rows, list):
-            raise DatasetFormatError(f"{path}: expected a JSON list of records")
+        rows = read_table(self.table_dir, name)
         for k, row in enumerate(rows):
             if not isinstance(row, dict):
                 raise DatasetFormatError(f"{path}: record {k} is not a JSON object")

@@ -14,7 +14,6 @@ cache key stats (:mod:`datamodules.cache`).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -32,26 +31,12 @@ from datamodules.nuscenes_reader import (
     DatasetFormatError,
     can_bus_file,
     load_can_bus,
+    read_table,
     safe_path,
 )
 from datamodules.spec import CAMERA_NAMES
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-
-
-def read_table(table_dir: Path, name: str) -> list[Any]:
-    """The records of one table file; DatasetFormatError (the reader's messages) if it is missing,
-    not JSON or not a list."""
-    path = Path(table_dir) / f"{name}.json"
-    if not path.is_file():
-        raise DatasetFormatError(f"missing nuScenes table {str(path)!r}")
-    try:
-        rows = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetFormatError(f"{path}: not valid JSON ({err})") from err
-    if not isinstance(rows, list):
-        raise DatasetFormatError(f"{path}: expected a JSON list of records")
-    return rows
 
 
 def _str(value: Any) -> str | None:

@@ -1,9 +1,10 @@
 """The Lightning wrapper: clean or adversarial training of any :class:`EndToEndModel`.
 
-``training_step`` is the min-max of adversarial training: an inner maximisation over the noise at
-the model's injection points (``ma2t_pl.adversary``, gradients w.r.t. the noise only), then the
-outer loss ``sum_j W_j L_j`` on the adversarial forward, optionally mixed with the clean loss.
-With no adversary it is vanilla training. The per-module weights ``W_j`` live in
+``training_step`` is the min-max of adversarial training (:func:`ma2t_pl.training_step.
+step_losses`): an inner maximisation over the noise at the model's injection points
+(``ma2t_pl.adversary``, gradients w.r.t. the noise only), then the outer loss ``sum_j W_j L_j``
+on the adversarial forward, optionally mixed with the clean loss. With no adversary it is
+vanilla training. The per-module weights ``W_j`` live in
 ``loss_weights`` and are adapted by the DWAA callback (``callbacks.dwaa``); they are a plain
 attribute, never a buffer, because DDP broadcasts buffers from rank 0 at every forward.
 """
@@ -22,12 +23,14 @@ from lightning.pytorch import LightningModule
 from torch import Tensor
 
 from ma2t_pl import checkpoint_io
-from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
+from ma2t_pl.adversary import AdversaryConfig
+from ma2t_pl.adversary.objectives import weighted_total
 from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path, load_model_weights
-from ma2t_pl.injection import EndToEndModel, NoiseInjector
+from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.metrics import build_metrics
-from ma2t_pl.randomness import seeded
+from ma2t_pl.randomness import mix_seed
 from ma2t_pl.resume import DeferredSignal, normalise
+from ma2t_pl.training_step import step_losses
 
 
 class DrivingModule(LightningModule):
@@ -82,26 +85,14 @@ class DrivingModule(LightningModule):
 
     # ----------------------------------------------------------------------------- training
     def weighted_loss(self, losses: Mapping[str, Tensor]) -> Tensor:
-        return sum(self.loss_weights[name] * losses[name] for name in self.module_names)
+        return weighted_total(losses, self.loss_weights)
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any] | None:
-        clean_losses: dict[str, Tensor] | None = None
-        if self.adversary is None:
-            losses = self.model(batch).losses
-            total = self.weighted_loss(losses)
-        else:
-            with (
-                seeded(self._attack_seed(), batch["img"].device),
-                attack_mode(self.model, self.adversary.bn_mode),
-            ):
-                attack = pgd_attack(self.model, batch, self.adversary, self.loss_weights)
-            noise = NoiseInjector(points=set(attack.noise), noise=attack.noise, requires_grad=False)
-            losses = self.model(batch, noise=noise).losses
-            total = self.weighted_loss(losses)
-            if self.clean_loss_weight > 0:
-                clean_losses = self.model(batch).losses
-                c = self.clean_loss_weight
-                total = (1 - c) * total + c * self.weighted_loss(clean_losses)
+        seed = self._attack_seed() if self.adversary is not None else None
+        step = step_losses(
+            self.model, batch, self.loss_weights, self.adversary, self.clean_loss_weight, seed
+        )
+        total, losses, clean_losses = step.total, step.losses, step.clean_losses
 
         if not self._all_ranks_finite(total):
             self.skipped_steps += 1
@@ -130,7 +121,7 @@ class DrivingModule(LightningModule):
         the same noise as an uninterrupted one, although the global RNG is not checkpointed."""
         base = int(os.environ.get("PL_GLOBAL_SEED", 0))
         rank = self.global_rank if self._trainer is not None else 0
-        return (base * 1_000_003 + self.global_step * 1_009 + rank) % (2**63)
+        return mix_seed(base, self.global_step, rank, outer_factor=1_009, bits=63)
 
     def _all_ranks_finite(self, loss: Tensor) -> bool:
         bad = torch.tensor(0.0 if torch.isfinite(loss) else 1.0, device=loss.device)

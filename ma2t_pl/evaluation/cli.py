@@ -18,12 +18,14 @@ import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
 from ma2t_pl.adversary.schedules import STEP_RULES
+from ma2t_pl.checkpoints import class_path
 from ma2t_pl.evaluation.naming import unique_names
 from ma2t_pl.evaluation.objectives import OBJECTIVES
 from ma2t_pl.evaluation.report import write_report, write_tables
 from ma2t_pl.evaluation.runner import evaluate
 from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
 from ma2t_pl.evaluation.trainer import EvaluationRun
+from ma2t_pl.models.registry import model_class
 
 DEFAULT_ATTACKS = "clean,fgsm,mifgsm,pgd_linf,pgd_l2,pgd_l1,autoattack"
 DATA_OPTIONS = (
@@ -95,12 +97,7 @@ def model_section(config: Path | None, model: str | None) -> tuple[str | None, d
     if config is not None and model is not None:
         raise ValueError("give --config or --model, not both")
     if model is not None:
-        from ma2t_pl.models import MODELS
-
-        if model not in MODELS:
-            raise ValueError(f"--model must be one of {', '.join(sorted(MODELS))}, got {model!r}")
-        cls = MODELS[model]
-        return f"{cls.__module__}.{cls.__qualname__}", {}
+        return class_path(model_class(model, "--model")), {}
     if config is None:
         return None, {}
     section = read_config(config).get("model", {}).get("model")

@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ma2t_pl.randomness import generator
+from ma2t_pl.randomness import SCENE_FACTOR, generator, mix_seed
 
 SEVERITIES = (1, 2, 3, 4, 5)
 GAUSSIAN_NOISE = (0.08, 0.12, 0.18, 0.26, 0.38)
@@ -243,7 +243,7 @@ class CorruptImages:
         """``(seed, scene_index, frame_index)`` mixed into one seed (index if they are absent)."""
         scene = int(batch["scene_index"][index]) if "scene_index" in batch else 0
         frame = int(batch["frame_index"][index]) if "frame_index" in batch else index
-        return (self.seed * 1_000_003 + scene * 10_007 + frame) % (2**63)
+        return mix_seed(self.seed, scene, frame, outer_factor=SCENE_FACTOR, bits=63)
 
     def __call__(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         img = batch["img"]

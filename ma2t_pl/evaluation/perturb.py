@@ -21,14 +21,15 @@ from ma2t_pl.evaluation.sanity import reference_pgd
 from ma2t_pl.evaluation.specs import AttackSettings, AttackSpec, image_attack_kwargs
 from ma2t_pl.evaluation.transfer import PerturbationStore
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
+from ma2t_pl.randomness import SCENE_FACTOR, mix_seed
 
 
 def batch_seed(seed: int, batch: Mapping[str, Any], batch_idx: int) -> int:
     """The attack seed of a batch, fixed by its first sample (see the module docstring)."""
     if "scene_index" in batch and "frame_index" in batch:
         scene, frame = int(batch["scene_index"][0]), int(batch["frame_index"][0])
-        return (seed * 1_000_003 + scene * 10_007 + frame) % (2**31)
-    return (seed * 1_000_003 + batch_idx) % (2**31)
+        return mix_seed(seed, scene, frame, outer_factor=SCENE_FACTOR, bits=31)
+    return mix_seed(seed, 0, batch_idx, outer_factor=SCENE_FACTOR, bits=31)
 
 
 @dataclass

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
-from ma2t_pl.checkpoints import load_model
+from ma2t_pl.checkpoints import class_path, load_model
 from ma2t_pl.config_files import config_file
 from ma2t_pl.evaluation.report import write_tables
 from ma2t_pl.evaluation.runner import evaluate, transfer_attacks
@@ -37,6 +37,7 @@ from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
 from ma2t_pl.evaluation.trainer import EvaluationRun
 from ma2t_pl.experiments.presets import Preset, Schedule
 from ma2t_pl.lightning_cli import lightning_main
+from ma2t_pl.models.registry import model_class
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
@@ -104,12 +105,9 @@ class Workspace:
         return NuScenesDataModule(**self.data_section())
 
     def model_section(self, model: str) -> tuple[str, dict[str, Any]]:
-        from ma2t_pl.models import MODELS
-
-        if model not in MODELS:
-            raise ValueError(f"unknown model {model!r}; known: {', '.join(sorted(MODELS))}")
-        cls = MODELS[model]
-        return f"{cls.__module__}.{cls.__qualname__}", dict(self.preset.model_args.get(model, {}))
+        """(class path, init args) of a registered model, with the preset's arguments."""
+        cls = model_class(model)
+        return class_path(cls), dict(self.preset.model_args.get(model, {}))
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -24,11 +24,15 @@ from typing import Any
 
 import torch
 from torch import Tensor
-from torchmetrics import Metric
 
 from datamodules import spec
 from ma2t_pl.metrics.inputs import field, same_batch
-from ma2t_pl.metrics.planning import Convention, plan_step_errors, planning_summary
+from ma2t_pl.metrics.planning import (
+    Convention,
+    PlanningMetric,
+    plan_step_errors,
+    planning_summary,
+)
 
 FREE = "free"
 GROUPS: tuple[str, ...] = (*spec.ABILITIES, FREE)
@@ -65,7 +69,7 @@ def group_summary(
     return out
 
 
-class AbilityPlanningMetric(Metric):
+class AbilityPlanningMetric(PlanningMetric):
     """Planning L2 (m) and collision rate averaged over 1 / 2 / 3 s, per ability (module doc).
 
     Example:
@@ -81,21 +85,8 @@ class AbilityPlanningMetric(Metric):
         {'plan_l2_at_avg/traffic_signs': 1.0, 'plan_l2_at_avg/free': 0.0}
     """
 
-    higher_is_better = False
-    is_differentiable = False
-    full_state_update = False
-
-    def __init__(self, convention: Convention = "at", **kwargs: Any) -> None:
-        super().__init__(**kwargs)
-        if convention not in ("at", "upto", "both"):
-            raise ValueError(
-                f"AbilityPlanningMetric convention must be 'at', 'upto' or 'both', got {convention!r}"
-            )
-        self.convention = convention
-        zeros = torch.zeros(len(GROUPS), spec.PLAN_STEPS, dtype=torch.float64)
-        self.add_state("l2_sum", default=zeros.clone(), dist_reduce_fx="sum")
-        self.add_state("collision_sum", default=zeros.clone(), dist_reduce_fx="sum")
-        self.add_state("count", default=zeros.clone(), dist_reduce_fx="sum")
+    def state_shape(self) -> tuple[int, ...]:
+        return (len(GROUPS),)
 
     def update(self, outputs: Mapping[str, Any], batch: Mapping[str, Any]) -> None:
         if "ability" not in batch:

@@ -185,13 +185,18 @@ class PlanningMetric(Metric):
         super().__init__(**kwargs)
         if convention not in ("at", "upto", "both"):
             raise ValueError(
-                f"PlanningMetric convention must be 'at', 'upto' or 'both', got {convention!r}"
+                f"{type(self).__name__} convention must be 'at', 'upto' or 'both', "
+                f"got {convention!r}"
             )
         self.convention = convention
-        zeros = torch.zeros(spec.PLAN_STEPS, dtype=torch.float64)
+        zeros = torch.zeros(*self.state_shape(), spec.PLAN_STEPS, dtype=torch.float64)
         self.add_state("l2_sum", default=zeros.clone(), dist_reduce_fx="sum")
         self.add_state("collision_sum", default=zeros.clone(), dist_reduce_fx="sum")
         self.add_state("count", default=zeros.clone(), dist_reduce_fx="sum")
+
+    def state_shape(self) -> tuple[int, ...]:
+        """The leading shape of the per-step sums: none here, one row per group in a subclass."""
+        return ()
 
     def update(self, outputs: dict[str, Any], batch: dict[str, Any]) -> None:
         l2, hits, mask = plan_step_errors(outputs, batch)

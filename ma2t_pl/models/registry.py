@@ -14,14 +14,16 @@ from ma2t_pl.models.vad_mini import VADMini
 MODELS: dict[str, type[EndToEndModel]] = {"uniad_mini": UniADMini, "vad_mini": VADMini}
 
 
+def model_class(name: str, option: str = "model") -> type[EndToEndModel]:
+    """The registered class ``name``; an unknown name is an error naming ``option``."""
+    if name not in MODELS:
+        raise ValueError(f"{option} must be one of {', '.join(sorted(MODELS))}, got {name!r}")
+    return MODELS[name]
+
+
 def build_model(name: str, **kwargs: Any) -> EndToEndModel:
     """The registered model ``name`` built with ``kwargs``."""
-
-    try:
-        cls = MODELS[name]
-    except KeyError:
-        raise KeyError(f"unknown model {name!r}; known: {', '.join(sorted(MODELS))}") from None
-    return cls(**kwargs)
+    return model_class(name)(**kwargs)
 
 
 def parse_model_args(items: Iterable[str]) -> dict[str, Any]:
