@@ -21,8 +21,8 @@ time of one inner iteration (``pgd_attack`` with K = 1: forward, gradient to the
 projection) gives the step's floor, ``1 + K x inner / clean``: what the step would cost if the
 final forward and the parameter update were free; a ratio near it has no waste to remove::
 
-    python benchmarks/step_time.py [--dataroot DIR] [--precision bf16-mixed] [--repeats 5]
-        [--model-arg occ_stride=2] [--model-arg history=2]
+    python -m benchmarks.step_time [--dataroot DIR] [--precision bf16-mixed] [--repeats 5]
+        [--model-arg occ_stride=2] [--model-arg history=2]    # from the repository root
 
 Without ``--dataroot`` a 2-scene synthetic dataroot at the default image size is generated in a
 temporary folder; the batch is the first train batch of ``NuScenesDataModule`` (batch 4).
@@ -42,7 +42,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from studies.model_args import parse_model_args
 
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.generate import generate_dataroot
@@ -54,6 +53,7 @@ from ma2t_pl.config_files import load_config
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.models.registry import MODELS
 from ma2t_pl.training_step import step_losses
+from studies.model_args import parse_model_args
 
 METHODS = ("clean", "ma2t", "fat", "p1", "p2", "pinf")
 

@@ -1,6 +1,6 @@
 """MA2T, a baseline (Pinf) and vanilla training keep both ranks identical under 2-process DDP.
 
-Lightning's ``ddp`` relaunches ``sys.argv``, so the fits run in ``scripts/ddp_check.py``, started
+Lightning's ``ddp`` relaunches ``sys.argv``, so the fits run in ``tests/harness/ddp_check.py``, started
 here as a subprocess; each rank of each mode reports what it gathered from both ranks.
 """
 
@@ -16,7 +16,8 @@ import pytest
 
 from tests.untouched import untouched
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ddp_check.py"
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "tests" / "harness" / "ddp_check.py"
 STEPS = 6
 
 
@@ -98,7 +99,7 @@ def test_two_process_fit_on_a_one_scene_val_split_stops_with_one_clear_message(
         "model:\n  model:\n    class_path: ma2t_pl.models.UniADMini\n"
         "    init_args: {dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}\n"
     )
-    config = SCRIPT.parents[1] / "configs" / "vanilla_uniad_mini.yaml"
+    config = REPO / "configs" / "vanilla_uniad_mini.yaml"
     cmd = [
         sys.executable, "-m", "ma2t_pl", "fit", f"--config={config}",
         f"--config={tmp_path / 'overrides.yaml'}", f"--data.dataroot={small_dataroot}",
@@ -110,7 +111,7 @@ def test_two_process_fit_on_a_one_scene_val_split_stops_with_one_clear_message(
     with untouched(small_dataroot):
         done = subprocess.run(
             cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path,
-            env={**os.environ, "PYTHONPATH": str(SCRIPT.parents[1])},
+            env={**os.environ, "PYTHONPATH": str(REPO)},
         )  # fmt: skip
     out = done.stdout + done.stderr
     assert done.returncode != 0

@@ -8,7 +8,7 @@ progress bar and ``limit_val_batches``. Under DDP the datamodule gives each rank
 (none repeated) and every number (task metrics, attack damage, sample counts, per-sample
 planning L2, seconds summed over ranks) comes from torchmetrics states reduced at ``compute``;
 both paths are tested (``tests/evaluation/test_evaluate_ddp.py`` runs
-``scripts/evaluate_ddp_check.py``, which requires identical numbers with 1 and 2
+``tests/harness/evaluate_ddp_check.py``, which requires identical numbers with 1 and 2
 processes). They match exactly when the batches match, i.e. when every val scene's length is a
 multiple of the batch size (a single-process batch can otherwise straddle two scenes, which
 changes that batch's attack seed and random start). A rank without val batches is refused on

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Any
-
-import yaml
 
 from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.models.uniad_mini import UniADMini
@@ -24,14 +21,3 @@ def model_class(name: str, option: str = "model") -> type[EndToEndModel]:
 def build_model(name: str, **kwargs: Any) -> EndToEndModel:
     """The registered model ``name`` built with ``kwargs``."""
     return model_class(name)(**kwargs)
-
-
-def parse_model_args(items: Iterable[str]) -> dict[str, Any]:
-    """``["dim=16", "bev_size=[8, 8]"]`` -> constructor kwargs (values read as YAML)."""
-    kwargs: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--model-arg expects KEY=VALUE, got {item!r}")
-        kwargs[key] = yaml.safe_load(value)
-    return kwargs

@@ -1,7 +1,7 @@
 """``evaluate`` gives the same numbers in one process and under 2-process DDP (gloo, CPU).
 
 Lightning's ``ddp`` relaunches ``sys.argv``, so both runs happen in
-``scripts/evaluate_ddp_check.py``, started here as a subprocess; its rank 0 reports both results
+``tests/harness/evaluate_ddp_check.py``, started here as a subprocess; its rank 0 reports both results
 documents and their differences. Three val scenes of three samples, batches of three: rank 0
 gets one scene (one batch), rank 1 two, and nine samples do not split evenly over two ranks, so
 a sampler that pads ranks to equal length (``DistributedSampler``) would show as a tenth sample.
@@ -19,7 +19,7 @@ import pytest
 from datamodules.generate import generate_dataroot
 from tests.conftest import SMALL_IMAGE_SIZE
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "evaluate_ddp_check.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "harness" / "evaluate_ddp_check.py"
 ATTACKS = ["clean", "fgsm", "pgd_linf", "module_wise"]
 SAMPLES = 9  # 3 val scenes x 3 samples
 

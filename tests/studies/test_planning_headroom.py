@@ -1,11 +1,11 @@
-"""``scripts/planning_headroom.py``: the privileged inputs are what they claim to be."""
+"""``studies/planning_headroom.py``: the privileged inputs are what they claim to be."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from tests.script_loading import load_script
+from tests.studies.loading import load_study
 from tests.test_baselines import _planning_data
 
 
@@ -18,7 +18,7 @@ def _boxes(rows: list[tuple[float, float, float]]) -> torch.Tensor:
 
 
 def test_lead_is_the_nearest_agent_in_the_corridor_ahead():
-    script = load_script("planning_headroom")
+    script = load_study("planning_headroom")
     # behind the ego, beside the lane, padding (masked) nearest of all, then two in the lane
     boxes = _boxes([(0.0, -5.0, 1.0), (3.0, 4.0, 1.0), (0.0, 2.0, 9.0), (1.0, 30.0, 5.0),
                     (-0.5, 12.0, 2.5)])  # fmt: skip
@@ -33,7 +33,7 @@ def test_lead_is_the_nearest_agent_in_the_corridor_ahead():
 
 
 def test_nearest_agents_are_sorted_by_distance_and_padded():
-    script = load_script("planning_headroom")
+    script = load_study("planning_headroom")
     boxes = _boxes([(0.0, 30.0, 1.0), (3.0, -4.0, 2.0), (0.0, 1.0, 9.0)])
     mask = torch.tensor([[True, True, False]])  # the nearest is padding
     feats = script.nearest_agents_features({"gt_boxes": boxes, "agent_mask": mask}, k=4)
@@ -44,7 +44,7 @@ def test_nearest_agents_are_sorted_by_distance_and_padded():
 
 
 def test_lead_future_is_that_agents_true_future_over_the_plan_horizon():
-    script = load_script("planning_headroom")
+    script = load_study("planning_headroom")
     boxes = _boxes([(0.0, 10.0, 1.0), (0.0, 20.0, 1.0)])
     future = torch.zeros(1, 2, 12, 2)
     future[0, 0, :, 1] = torch.arange(1, 13) * 6.0  # the lead: 6 m per step ahead
@@ -59,7 +59,7 @@ def test_lead_future_is_that_agents_true_future_over_the_plan_horizon():
 
 
 def test_stop_line_features_read_the_distance_ahead_and_the_rule():
-    script = load_script("planning_headroom")
+    script = load_study("planning_headroom")
     data = {
         "stop_line": torch.tensor([[[-3.0, 30.0], [3.0, 30.0]], [[0.0, 0.0], [0.0, 0.0]]]),
         "stop_rule": torch.tensor([1, 0]),
@@ -69,7 +69,7 @@ def test_stop_line_features_read_the_distance_ahead_and_the_rule():
 
 
 def test_headroom_report_fits_every_planner_and_compares_with_blind():
-    script = load_script("planning_headroom")
+    script = load_study("planning_headroom")
     train, val = _planning_data(5), _planning_data(2, seed=1)
     for data in (train, val):
         n = len(data["command"])

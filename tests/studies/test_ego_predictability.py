@@ -1,4 +1,4 @@
-"""``scripts/ego_predictability.py``: the re-simulation is the world's own, minus what it says."""
+"""``studies/ego_predictability.py``: the re-simulation is the world's own, minus what it says."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 from datamodules.agents import idm_acceleration
 from datamodules.world import build_scene
-from tests.script_loading import load_script
+from tests.studies.loading import load_study
 
 
 def _scene_with_events():
@@ -22,7 +22,7 @@ def _scene_with_events():
 
 
 def test_an_untouched_copy_replays_the_scene_exactly():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     sim = build_scene(0, 1, 8).simulation
     for _ in range(7):
         sim.step(0.1, sim.state().xy[0])
@@ -32,7 +32,7 @@ def test_an_untouched_copy_replays_the_scene_exactly():
 
 
 def test_only_events_under_way_survive_and_only_when_asked():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     sim = _scene_with_events()
     actor = next(a for a in sim.actors if a.events)
     t0, t1, factor = actor.events[0]
@@ -48,7 +48,7 @@ def test_only_events_under_way_survive_and_only_when_asked():
 
 
 def test_errors_cover_the_plan_horizon_and_stop_at_the_scene_end():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     errors = script.scene_errors(0, 0, samples=5)
     for per_keyframe in errors.values():
         assert len(per_keyframe) == 4  # the last keyframe has no future
@@ -59,7 +59,7 @@ def test_errors_cover_the_plan_horizon_and_stop_at_the_scene_end():
 
 
 def test_the_ego_alone_starts_where_and_as_fast_as_the_ego_is():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     sim = build_scene(0, 2, 8).simulation
     for _ in range(6):
         sim.step(0.1, sim.state().xy[0])
@@ -69,7 +69,7 @@ def test_the_ego_alone_starts_where_and_as_fast_as_the_ego_is():
 
 
 def test_the_desired_speed_read_back_is_the_one_the_idm_drove_by():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     for speed, wanted, gap, lead in [(10.0, 14.0, np.inf, 0.0), (6.0, 9.0, 25.0, 5.0)]:
         accel = float(idm_acceleration(np.array(speed), np.array(wanted), np.array(gap), lead))
         assert script.desired_speed(speed, accel, gap, lead) == pytest.approx(wanted, rel=1e-9)
@@ -82,11 +82,11 @@ def _ego_alone_after(index: int, steps: int):
     sim = build_scene(0, index, 8).simulation
     for _ in range(steps):
         sim.step(0.1, sim.state().xy[0])
-    return load_script("ego_predictability").ego_alone(sim)
+    return load_study("ego_predictability").ego_alone(sim)
 
 
 def test_following_no_one_on_a_clear_road_is_the_ego_driving_alone():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     for index in range(3):
         alone = _ego_alone_after(index, 6)
         ahead = copy.deepcopy(alone)
@@ -98,7 +98,7 @@ def test_following_no_one_on_a_clear_road_is_the_ego_driving_alone():
 
 
 def test_a_slower_obstacle_ahead_makes_the_follower_cover_less_ground():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     alone = _ego_alone_after(0, 6)
     free = script.LeadView(float(alone.s[0]), float(alone.v[0]), 0.5, np.inf, 0.0, 0.0)
     behind = replace(free, gap=15.0, lead_speed=2.0)
@@ -113,7 +113,7 @@ def test_a_slower_obstacle_ahead_makes_the_follower_cover_less_ground():
 
 
 def test_perception_errors_are_reproducible_and_leave_a_clear_road_alone():
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     noise = ((0.0, 0.0), (0.85, 1.9))
     first = script.scene_errors(0, 1, samples=6, perception_noise=noise)
     again = script.scene_errors(0, 1, samples=6, perception_noise=noise)
@@ -127,7 +127,7 @@ def test_perception_errors_are_reproducible_and_leave_a_clear_road_alone():
 
 
 def test_a_malformed_perception_noise_is_refused_by_name(capsys):
-    script = load_script("ego_predictability")
+    script = load_study("ego_predictability")
     with pytest.raises(SystemExit):
         script.main(["--perception-noise", "0.4-1.0"])
     assert "--perception-noise" in capsys.readouterr().err

@@ -11,7 +11,7 @@ equality proves nothing) and that the parameters moved. Each rank writes ``<work
 Run it as a script (Lightning's ``ddp`` relaunches ``sys.argv``, so every rank runs the same
 sequence of fits)::
 
-    python scripts/ddp_check.py --dataroot DATAROOT --workdir DIR [--modes ma2t pinf vanilla]
+    python tests/harness/ddp_check.py --dataroot DATAROOT --workdir DIR [--modes ma2t pinf vanilla]
 
 Exit status 0 means every mode passed.
 """
@@ -29,7 +29,7 @@ import lightning.pytorch as pl
 import torch
 import torch.distributed as dist
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 sys.path[:0] = [str(REPO), str(Path(__file__).resolve().parent)]
 
 from callbacks.dwaa import DWAA  # noqa: E402

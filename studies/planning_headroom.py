@@ -17,11 +17,11 @@ on held-out training scenes, mean of three seeds):
   now (red light, stop sign), from the synthetic expansion: what reading the lights and signs
   perfectly would give; ``stop_line_lead``: that and ``lead``.
 
-What a frame of the world holds is measured by ``scripts/ego_predictability.py`` (nearly all
+What a frame of the world holds is measured by ``studies/ego_predictability.py`` (nearly all
 of the ego's future); these fits measure how much of it a planner learns from the training
 scenes at hand::
 
-    python scripts/planning_headroom.py [--dataroot DIR --version v1.0-mini] [--val-scenes 8]
+    python studies/planning_headroom.py [--dataroot DIR --version v1.0-mini] [--val-scenes 8]
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def headroom_report(
 
 
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:
-    """The dataroot options of the planning scripts (default: the embedded synthetic data)."""
+    """The dataroot options of the planning studies (default: the embedded synthetic data)."""
     parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
     parser.add_argument("--version", default="v1.0-trainval")
     parser.add_argument("--val-scenes", type=int, default=8)

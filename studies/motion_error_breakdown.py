@@ -24,7 +24,7 @@ on the ground at distance ``Z`` sits ``f h / Z`` pixels below the horizon of a c
 camera of ``datamodules.rig`` at the default image size); a detector much below that at some
 distance reads depth from sub-pixel cues.
 
-    python scripts/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
+    python studies/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
         [--history 2]   # a model trained with history: 2 (and data.history: 2)
         [--split train] [--model-arg image_stride=4]
 """
@@ -32,6 +32,7 @@ distance reads depth from sub-pixel cues.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import torch
@@ -42,10 +43,12 @@ from datamodules.rig import camera_rig
 from datamodules.spec import DEFAULT_IMAGE_SIZE, KEYFRAME_HZ
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors
-from ma2t_pl.models import UniADMini, VADMini
-from ma2t_pl.models.registry import parse_model_args
+from ma2t_pl.models.registry import MODELS
 
-MODELS = {"uniad_mini": UniADMini, "vad_mini": VADMini}
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from model_args import parse_model_args  # noqa: E402
+
 STANDING_SPEED = 0.5  # m/s: agents below it count as standing
 # m from the lidar origin: the BEV grid's sides are 32 m away, its corners 45.3 m
 DISTANCE_BINS = (0.0, 10.0, 20.0, 32.0, 46.0)

@@ -28,7 +28,7 @@ ego's acceleration (the CAN bus's) by inverting the IDM (:func:`desired_speed`):
   else exact: how precise a camera model's perception must be for such a planner to pay.
 
 Compare with the blind planner on the same split (``ma2t baselines``): ``python
-scripts/ego_predictability.py [--scenes 56] [--val-scenes 8] [--seed 0]
+studies/ego_predictability.py [--scenes 56] [--val-scenes 8] [--seed 0]
 [--perception-noise 0.4:1.0,0.85:1.9]``.
 """
 

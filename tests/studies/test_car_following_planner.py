@@ -1,4 +1,4 @@
-"""``scripts/car_following_planner.py``: the world's corridor test and IDM, from boxes."""
+"""``studies/car_following_planner.py``: the world's corridor test and IDM, from boxes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from datamodules.spec import EGO_LENGTH, PLAN_STEPS
-from tests.script_loading import load_script
+from tests.studies.loading import load_study
 
 STRAIGHT = np.array([[0.0, 0.0], [0.0, 10.0]])
 
@@ -18,7 +18,7 @@ def _box(x: float, y: float, vy: float = 0.0, w: float = 1.8, length: float = 4.
 
 
 def test_a_path_is_resampled_evenly_and_continued_straight():
-    script = load_script("car_following_planner")
+    script = load_study("car_following_planner")
     s, xy, heading = script.resample(np.array([[0.0, 0.0], [0.0, 5.0], [0.0, 5.0]]))
     assert np.allclose(np.diff(s), script.PATH_SPACING)
     assert s[-1] > 5.0 + script.PATH_EXTENSION - 1.0  # the repeat dropped, then extended
@@ -29,7 +29,7 @@ def test_a_path_is_resampled_evenly_and_continued_straight():
 
 
 def test_the_corridor_holds_what_is_ahead_in_the_lane_and_nothing_else():
-    script = load_script("car_following_planner")
+    script = load_study("car_following_planner")
     path = script.resample(STRAIGHT)
     front = EGO_LENGTH / 2
     gap, speed = script.corridor_obstacle(path, np.stack([_box(0.3, 20.0, vy=4.0)]), speed=10.0)
@@ -43,7 +43,7 @@ def test_the_corridor_holds_what_is_ahead_in_the_lane_and_nothing_else():
 
 
 def test_on_a_clear_road_at_a_steady_speed_the_rule_keeps_it():
-    script = load_script("car_following_planner")
+    script = load_study("car_following_planner")
     plan = script.follow(script.resample(STRAIGHT), 8.0, 0.0, np.inf, 0.0)
     t = np.arange(1, PLAN_STEPS + 1) / 2
     assert plan.shape == (PLAN_STEPS, 2)
@@ -51,7 +51,7 @@ def test_on_a_clear_road_at_a_steady_speed_the_rule_keeps_it():
 
 
 def test_behind_a_standing_obstacle_the_rule_stops_short_of_it():
-    script = load_script("car_following_planner")
+    script = load_study("car_following_planner")
     path = script.resample(STRAIGHT)
     gap, lead = script.corridor_obstacle(path, _box(0.0, 25.0)[None], speed=8.0)
     plan = script.follow(path, 8.0, 0.0, gap, lead)
@@ -62,7 +62,7 @@ def test_behind_a_standing_obstacle_the_rule_stops_short_of_it():
 
 
 def test_plans_come_for_every_sample_and_a_wrong_path_kind_is_named():
-    script = load_script("car_following_planner")
+    script = load_study("car_following_planner")
     n = 3
     data = {
         "ego_status": torch.tensor(
@@ -85,7 +85,7 @@ def test_plans_come_for_every_sample_and_a_wrong_path_kind_is_named():
 
 
 def test_a_plan_moved_onto_the_true_path_keeps_its_distances_and_loses_its_geometry():
-    script = load_script("car_following_planner")
+    script = load_study("car_following_planner")
     target = torch.tensor(
         [[[0.0, 2.0], [0.0, 4.0], [1.0, 5.0], [2.0, 5.0], [3.0, 5.0], [4.0, 5.0]]]
     )

@@ -1,7 +1,7 @@
 """Check that ``evaluate`` gives the same numbers in one process and under 2-process CPU DDP.
 
 A tiny, seeded, randomly initialised UniAD-mini is saved as a checkpoint and evaluated by
-:func:`ma2t_pl.evaluation.runner.evaluate` on the val scenes of ``--dataroot`` under clean, FGSM,
+the evaluation's :func:`~ma2t_pl.evaluation.runner.evaluate` on the val scenes of ``--dataroot`` under clean, FGSM,
 PGD-Linf and the module-wise adaptive attack, first with ``devices=1``, then with
 ``accelerator=cpu, devices=2, strategy=ddp`` (gloo). Every number of every attack (task metrics,
 damage, sample and forward counts, per-sample planning L2) must be equal in both runs: the
@@ -14,7 +14,7 @@ val scene for two processes).
 Run it as a script (Lightning's ``ddp`` relaunches ``sys.argv``, so every rank runs the same
 sequence of evaluations; rank 1 starts at the first DDP one)::
 
-    python scripts/evaluate_ddp_check.py --dataroot DATAROOT --workdir DIR
+    python tests/harness/evaluate_ddp_check.py --dataroot DATAROOT --workdir DIR
 
 The dataroot needs more than ``--val-scenes`` scenes (at least two val scenes, so each rank gets
 one), all of one length, a multiple of ``--batch-size`` (so one process batches the samples as
@@ -36,15 +36,11 @@ import torch
 import torch.distributed as dist
 from lightning.pytorch.utilities import rank_zero_only
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from datamodules.datamodule import NuScenesDataModule  # noqa: E402
-from ma2t_pl.checkpoints import (  # noqa: E402
-    MODEL_CLASS_KEY,
-    class_path,
-    load_model,  # noqa: E402
-)
+from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path, load_model  # noqa: E402
 from ma2t_pl.evaluation.runner import evaluate, evaluate_model  # noqa: E402
 from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks  # noqa: E402
 from ma2t_pl.evaluation.trainer import EvaluationRun  # noqa: E402

@@ -19,7 +19,7 @@ training scenes, mean over seeds) on the first ``n`` training scenes for each ``
 ``route`` and ``blocker`` come from re-running the world's simulation, not from the dataset,
 so they exist for synthetic scenes only::
 
-    python scripts/planning_data_scaling.py [--sizes 30,120,480] [--val-scenes 40] [--seeds 2]
+    python studies/planning_data_scaling.py [--sizes 30,120,480] [--val-scenes 40] [--seeds 2]
         [--out DIR]   # default: a temporary folder, removed afterwards
 """
 

@@ -1,4 +1,4 @@
-"""``scripts/motion_error_breakdown.py`` judges exactly the agents MotionMetric judges."""
+"""``studies/motion_error_breakdown.py`` judges exactly the agents MotionMetric judges."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 
 from ma2t_pl.metrics.motion import MotionMetric
 from tests.metrics.test_motion import _scene
-from tests.script_loading import load_script
+from tests.studies.loading import load_study
 
 
 def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
@@ -18,7 +18,7 @@ def test_breakdown_agrees_with_the_metric_and_isolates_the_centre_error():
     metric = MotionMetric()
     metric.update(out, batch)
     expected = {k: float(v) for k, v in metric.compute().items()}
-    rows = load_script("motion_error_breakdown").breakdown(
+    rows = load_study("motion_error_breakdown").breakdown(
         lambda b: SimpleNamespace(outputs=out), [batch]
     )
     assert len(rows["min_ade"]) == expected["motion_matched"] == 2
@@ -39,7 +39,7 @@ def test_centre_error_splits_along_and_across_the_ray_from_the_ego():
     out, batch = _scene()
     batch["img"] = torch.zeros(1, 6, 3, 4, 4)
     out["det_boxes"][0, 1, 0:2] = torch.tensor([10.4, 0.3])  # pedestrian at (10, 0): 0.4 deeper
-    rows = load_script("motion_error_breakdown").breakdown(
+    rows = load_study("motion_error_breakdown").breakdown(
         lambda b: SimpleNamespace(outputs=out), [batch]
     )
     assert float(rows["centre_error"][1]) == pytest.approx(0.5)
@@ -65,13 +65,13 @@ def test_the_script_runs_on_a_checkpoint_and_a_split(
         "--history", "1", "--model-arg", "dim=8", "--model-arg", "num_queries=8",
         "--model-arg", "bev_size=[8, 8]", "--model-arg", "image_stride=4",
     ]  # fmt: skip
-    load_script("motion_error_breakdown").main(args)
+    load_study("motion_error_breakdown").main(args)
     out = capsys.readouterr().out
     assert f"({split}):" in out and "velocity_error" in out
 
 
 def test_one_pixel_row_spans_distance_squared_over_focal_times_height():
-    script = load_script("motion_error_breakdown")
+    script = load_study("motion_error_breakdown")
     # default rig: front camera focal 1266 px at 1600 wide, scaled to 128 (101.28 px), 1.51 m up
     depth = script.depth_per_pixel_row(torch.tensor([10.0, 20.0]))
     assert depth.tolist() == pytest.approx([100 / (101.28 * 1.51), 400 / (101.28 * 1.51)])

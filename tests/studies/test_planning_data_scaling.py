@@ -1,4 +1,4 @@
-"""``scripts/planning_data_scaling.py``: the grey-image data and the simulator's inputs are right."""
+"""``studies/planning_data_scaling.py``: the grey-image data and the simulator's inputs are right."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from torch.utils.data import DataLoader
 from datamodules.datamodule import NuScenesDataModule, collate_samples
 from ma2t_pl.baselines import PLAN_KEYS, gather
 from tests.conftest import SMALL_IMAGE_SIZE
-from tests.script_loading import load_script
+from tests.studies.loading import load_study
 from tests.test_baselines import _planning_data
 
-script = load_script("planning_data_scaling")
+script = load_study("planning_data_scaling")
 
 
 def test_simulator_features_are_the_egos_obstacle_and_route_limits():
