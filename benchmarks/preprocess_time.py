@@ -1,7 +1,7 @@
 """Time to preprocess one scene into the datamodule's cache (targets, map rasters, images).
 
 The first run of any config caches every scene of its dataroot once (``build_cache``); this
-times :func:`~datamodules.datamodule.preprocess_scene` on the first ``--scenes`` scenes and
+times :func:`~datamodules.samples.preprocess_scene` on the first ``--scenes`` scenes and
 prints the seconds per scene (median and range over ``--rounds`` rounds) and how much of it the
 map rasters take::
 
@@ -18,8 +18,9 @@ import statistics
 import time
 
 from datamodules import map_raster
-from datamodules.datamodule import NuScenesDataModule, preprocess_scene
+from datamodules.datamodule import NuScenesDataModule
 from datamodules.nuscenes_reader import NuScenesTables
+from datamodules.samples import preprocess_scene
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

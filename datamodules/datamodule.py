@@ -8,39 +8,35 @@ one ``.npz`` per scene, images resized into one uint8 ``.npy`` per scene, memory
 (``mini_train``/``mini_val`` for v1.0-mini, ``train``/``val`` otherwise). The test loader reads
 the val scenes (nuScenes test has no annotations).
 
-The train loader is a :class:`ResumableLoader` over a :class:`ResumableSampler`: the shuffle of
-epoch ``e`` depends only on ``(seed, e)`` (and the rank's share under DDP), and the loader's
-position in the epoch goes into the checkpoint (Lightning's stateful-loader protocol), so a run
-resumed from a mid-epoch checkpoint sees exactly the batches the uninterrupted run would have.
-
-Val and test loaders keep scene order and are never shuffled. Under DDP they use
-:class:`SceneBlockSampler`, a ``DistributedSampler`` that gives each rank whole scenes without
-padding; Lightning 2.6 (``data_connector._requires_distributed_sampler``) leaves a loader alone
-whose sampler already is a ``DistributedSampler``, so no eval sample is duplicated. Ranks may get
-different numbers of batches: reduce metrics at epoch end (torchmetrics), not with per-step
-``sync_dist``.
+The samples are :mod:`datamodules.samples`' (preprocessed by :func:`preprocess_scene` into the
+cache). The train loader is a :class:`~datamodules.loaders.ResumableLoader` over a
+:class:`~datamodules.samplers.ResumableSampler`: the shuffle of epoch ``e`` depends only on
+``(seed, e)`` (and the rank's share under DDP), and the loader's position in the epoch goes into
+the checkpoint (Lightning's stateful-loader protocol), so a run resumed from a mid-epoch
+checkpoint sees exactly the batches the uninterrupted run would have. Val and test loaders keep
+scene order and are never shuffled; under DDP they use
+:class:`~datamodules.samplers.SceneBlockSampler` (whole scenes per rank).
 """
 
 from __future__ import annotations
 
 import functools
 import os
-import random
 import shutil
-from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
 from lightning.pytorch import LightningDataModule
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
-from datamodules import cache, map_raster, nuscenes_reader, targets, verify
-from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, load_image
+from datamodules import cache, map_raster, nuscenes_reader, samples, scene_files, targets, verify
+from datamodules.errors import DatasetFormatError
+from datamodules.loaders import ResumableLoader, seed_worker
+from datamodules.nuscenes_reader import NuScenesTables
+from datamodules.samplers import ResumableSampler, SceneBlockSampler
+from datamodules.samples import NuScenesSamples, collate_samples, preprocess_scene
 from datamodules.spec import (
-    CAMERA_NAMES,
     DEFAULT_IMAGE_SIZE,
     MAX_HISTORY,
     SYNTHETIC_SCENES,
@@ -54,274 +50,6 @@ from datamodules.spec import (
 # scenario world: traffic lights, stop signs, brake lamps, the synthetic expansion's labels; v5:
 # the manoeuvres: overtaking, merging and give-way scenes, their tags in the labels).
 SYNTHETIC_FORMAT = "v5"
-_PACKED = ("map_masks", "occ_future")  # bit-packed along the last axis in the cache
-_STRINGS = ("sample_token", "scene_token")
-
-
-def preprocess_scene(
-    tables: NuScenesTables,
-    scene_index: int,
-    layers: map_raster.MapLayers,
-    image_size: tuple[int, int],
-    grid: BEVGrid,
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """All targets of one scene stacked over its samples, and its images uint8 [S, N, 3, H, W]."""
-    scene = tables.scene_inputs(scene_index)
-    tokens = tables.scene_samples[scene_index]
-    rows: list[dict[str, np.ndarray]] = []
-    images = np.zeros((len(tokens), len(CAMERA_NAMES), 3, image_size[1], image_size[0]), np.uint8)
-    for frame, token in enumerate(tokens):
-        cams = tables.cameras(token)
-        row = targets.sample_targets(scene, frame, grid)
-        row.update(targets.scenario_targets(scene, frame))
-        row.update(map_raster.map_targets(layers, scene.lidar2global[frame], grid))
-        row.update(
-            targets.camera_targets(
-                scene.lidar2global[frame],
-                np.stack([c.cam2global for c in cams]),
-                np.stack([c.intrinsic for c in cams]),
-                np.array([c.size for c in cams], np.float64),
-                image_size,
-            )
-        )
-        for k, cam in enumerate(cams):
-            images[frame, k] = load_image(cam.image_path, cam.size, image_size).transpose(2, 0, 1)
-        rows.append(row)
-    arrays = {key: np.stack([r[key] for r in rows]) for key in rows[0]}
-    for key in _PACKED:
-        arrays[key] = np.packbits(arrays[key].astype(bool), axis=-1)
-    arrays["timestamp"] = scene.timestamps
-    arrays["sample_token"] = np.array(tokens, dtype=str)
-    arrays["scene_token"] = np.array([tables.scenes[scene_index]["token"]] * len(tokens), str)
-    return arrays, images
-
-
-class NuScenesSamples(Dataset):
-    """The cached samples of some scenes; ``__getitem__`` slices in-memory arrays and mmaps.
-
-    ``history=T`` adds the previous ``T`` keyframes of the same scene, nearest first (``prev_*``
-    keys of the spec), for temporal models; before a scene's first frame that frame repeats
-    itself with ``prev_valid`` False. ``frame_stride=k`` keeps every k-th sample of each scene
-    (its history still comes from every keyframe).
-    """
-
-    def __init__(
-        self,
-        folder: Path,
-        scenes: Sequence[dict[str, Any]],
-        grid: BEVGrid,
-        history: int = 0,
-        frame_stride: int = 1,
-    ) -> None:
-        if not 0 <= history <= MAX_HISTORY:
-            raise ValueError(
-                f"history must be 0 to {MAX_HISTORY} previous keyframes, got {history}"
-            )
-        self.folder = Path(folder)
-        self.scenes = list(scenes)
-        self.grid = grid
-        self.history = history
-        self.arrays = [cache.load_npz(self.folder / s["targets"]) for s in self.scenes]
-        if frame_stride < 1:
-            raise ValueError(f"data.val_stride must be >= 1, got {frame_stride}")
-        self.index = [
-            (k, f) for k, s in enumerate(self.scenes) for f in range(0, s["samples"], frame_stride)
-        ]
-        self._images: dict[int, np.ndarray] = {}
-
-    @property
-    def scene_lengths(self) -> list[int]:
-        return [sum(k == scene for k, _ in self.index) for scene in range(len(self.scenes))]
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def _scene_images(self, k: int) -> np.ndarray:
-        if k not in self._images:  # opened lazily so each worker maps its own view
-            self._images[k] = np.load(
-                self.folder / self.scenes[k]["images"], mmap_mode="r", allow_pickle=False
-            )
-        return self._images[k]
-
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        k, frame = self.index[i]
-        arr = self.arrays[k]
-        sample: dict[str, Any] = {}
-        for key, value in arr.items():
-            if key in _STRINGS:
-                sample[key] = str(value[frame])
-            elif key in _PACKED:
-                bits = np.unpackbits(value[frame], axis=-1, count=self.grid.width)
-                sample[key] = torch.from_numpy(bits.astype(np.float32))
-            else:
-                sample[key] = torch.from_numpy(np.array(value[frame]))
-        sample["agent_mask"] = sample["agent_mask"].bool()
-        img = np.asarray(self._scene_images(k)[frame], dtype=np.float32) / 255.0
-        sample["img"] = torch.from_numpy(img)
-        sample["scene_index"] = torch.tensor(self.scenes[k]["index"], dtype=torch.int64)
-        sample["frame_index"] = torch.tensor(frame, dtype=torch.int64)
-        if self.history:
-            sample.update(self._previous(k, frame))
-        return sample
-
-    def _previous(self, k: int, frame: int) -> dict[str, torch.Tensor]:
-        steps = range(1, self.history + 1)
-        prev = [max(frame - s, 0) for s in steps]
-        arr = self.arrays[k]
-        images = self._scene_images(k)
-        img = np.stack([np.asarray(images[f], dtype=np.float32) / 255.0 for f in prev])
-        now = np.linalg.inv(np.asarray(arr["lidar2global"][frame], dtype=np.float64))
-        before = np.stack([np.asarray(arr["lidar2global"][f], dtype=np.float64) for f in prev])
-        return {
-            "prev_img": torch.from_numpy(img),
-            "prev_lidar2img": torch.from_numpy(np.stack([arr["lidar2img"][f] for f in prev])),
-            "prev2lidar": torch.from_numpy((now @ before).astype(np.float32)),
-            "prev_valid": torch.tensor([frame - s >= 0 for s in steps]),
-        }
-
-
-def collate_samples(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Stack tensors along a new batch axis; strings become lists (spec batch layout)."""
-    out: dict[str, Any] = {}
-    for key in samples[0]:
-        values = [s[key] for s in samples]
-        out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else values
-    return out
-
-
-class SceneBlockSampler(DistributedSampler):
-    """Eval sampler for DDP: each rank gets consecutive whole scenes, in order, none repeated.
-
-    Scene ``s`` goes to the rank whose share of the samples holds the scene's midpoint, so ranks
-    get about the same number of samples and a metric that follows instances never sees a scene
-    split across ranks.
-    """
-
-    def __init__(self, dataset: NuScenesSamples, num_replicas: int, rank: int) -> None:
-        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
-        lengths = np.array(dataset.scene_lengths)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        owner = self.owners(dataset.scene_lengths, num_replicas)
-        self.indices = [
-            int(i)
-            for s, start in enumerate(starts)
-            if owner[s] == rank
-            for i in range(start, start + lengths[s])
-        ]
-        self.num_samples = len(self.indices)
-        self.total_size = int(lengths.sum())
-
-    @staticmethod
-    def owners(scene_lengths: Sequence[int], num_replicas: int) -> np.ndarray:
-        """The rank of every scene."""
-        lengths = np.array(scene_lengths, dtype=np.int64)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        total = max(int(lengths.sum()), 1)
-        owner = ((starts + lengths / 2) * num_replicas) // total
-        return np.minimum(owner, num_replicas - 1).astype(np.int64)
-
-    @classmethod
-    def check_every_rank_has_data(cls, dataset: NuScenesSamples, num_replicas: int) -> None:
-        """Raise, on every rank alike, when some rank would get no eval sample.
-
-        Lightning refuses a zero-length eval loader on one rank only ("DataLoader within local
-        rank has zero length") and the other ranks then die waiting for it; this check uses
-        nothing rank-specific, so all ranks stop at once with the same message.
-        """
-        owner = cls.owners(dataset.scene_lengths, num_replicas)
-        lengths = np.array(dataset.scene_lengths, dtype=np.int64)
-        samples = [int(lengths[owner == r].sum()) for r in range(num_replicas)]
-        empty = [r for r, n in enumerate(samples) if n == 0]
-        if empty:
-            scenes = len(dataset.scene_lengths)
-            raise ValueError(
-                f"DDP with {num_replicas} processes (trainer.devices x trainer.num_nodes) gives "
-                f"each rank whole val scenes, but the val split has {scenes} scene(s) "
-                f"({len(dataset)} samples), which leave rank(s) {empty} without a val batch: "
-                f"give the val split at least {num_replicas} scenes (data.val_scenes with "
-                "data.split: tail), validate or evaluate on fewer devices, or turn a fit's "
-                "validation off (--trainer.limit_val_batches 0)"
-            )
-
-    def __iter__(self) -> Iterator[int]:
-        return iter(self.indices)
-
-    def __len__(self) -> int:
-        return self.num_samples
-
-
-def seed_worker(worker_id: int, base: int, rank: int) -> None:
-    """``worker_init_fn`` of every loader: torch, numpy and ``random`` in loader worker
-    ``worker_id`` of ``rank`` start from a seed fixed by ``(base, rank, worker_id)``, whoever
-    builds the loader (LightningCLI seeds workers too, a plain Trainer or ``ma2t evaluate`` does
-    not). The samples draw no random numbers today; this keeps a future augmentation
-    reproducible."""
-    seed = (base * 1_000_003 + rank * 1_009 + worker_id) % 2**32
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    random.seed(seed)
-
-
-class ResumableSampler(DistributedSampler):
-    """Train sampler: this rank's share of a shuffle fixed by ``(seed, epoch)``.
-
-    The datamodule passes the ``seed_everything`` seed, as Lightning's own DDP sampler does.
-    Lightning calls ``set_epoch`` before every epoch; ``skip`` drops the first samples of the
-    next pass once (a resumed run's already trained part of the epoch). It is a
-    ``DistributedSampler``, so Lightning's DDP leaves it alone (one path for 1 and N processes).
-    """
-
-    def __init__(self, dataset: Dataset, num_replicas: int, rank: int, seed: int) -> None:
-        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
-        self.skip = 0
-
-    def __iter__(self) -> Iterator[int]:
-        indices = list(super().__iter__())
-        skip, self.skip = self.skip, 0
-        return iter(indices[skip:])
-
-
-class ResumableLoader(DataLoader):
-    """Train loader whose place in the epoch is saved in and restored from checkpoints.
-
-    Lightning does not prefetch from a loader with a length, so the batches yielded so far are the
-    batches trained so far. A state saved after the epoch's last batch resumes at the start of
-    the next epoch. ``load_state_dict`` sets absolute values, so applying a state twice is
-    harmless.
-
-    The state goes into checkpoints twice: Lightning saves ``_Stateful`` train loaders with the
-    fit loop, but (Lightning issue #20550, open in 2.6) never loads them back when
-    ``configure_optimizers`` asked for ``trainer.estimated_stepping_batches``, as ours does; so
-    :class:`NuScenesDataModule` also saves it in its own ``state_dict`` and applies it to the
-    train loader it builds after a restore.
-    """
-
-    sampler: ResumableSampler
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        if not isinstance(self.sampler, ResumableSampler):
-            raise TypeError(f"ResumableLoader needs a ResumableSampler, got {type(self.sampler)}")
-        self.batches_done = 0
-
-    def __iter__(self) -> Iterator[Any]:
-        assert self.batch_size is not None
-        self.batches_done = self.sampler.skip // self.batch_size
-        for batch in super().__iter__():
-            self.batches_done += 1
-            yield batch
-
-    def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.sampler.epoch, "batches_done": self.batches_done}
-
-    def load_state_dict(self, state: dict[str, int]) -> None:
-        assert self.batch_size is not None
-        epoch, done = int(state["epoch"]), int(state["batches_done"])
-        if done >= len(self):
-            epoch, done = epoch + 1, 0
-        self.sampler.set_epoch(epoch)
-        self.sampler.skip = done * self.batch_size
-        self.batches_done = done
 
 
 def official_split(version: str) -> tuple[set[str], set[str]]:
@@ -460,7 +188,9 @@ class NuScenesDataModule(LightningDataModule):
         maps = sorted((self.dataroot / "maps" / "expansion").glob("*.json"))
         can_bus = sorted((self.dataroot / "can_bus").glob("*_pose.json"))
         can_bus += sorted((self.dataroot / "synthetic").glob("*.json"))  # scenario labels
-        code = [Path(m.__file__) for m in (nuscenes_reader, targets, map_raster)]
+        code = [
+            Path(m.__file__) for m in (nuscenes_reader, scene_files, samples, targets, map_raster)
+        ]
         tables = cache.files_digest(files, self.dataroot)
         images = cache.memo_json(
             self.cache_root / "camera_files",

@@ -102,7 +102,8 @@ def render_preview(
     dataset item, no batch axis) is drawn as given and needs ``grid`` if not the default one.
     """
     from datamodules import cache
-    from datamodules.datamodule import NuScenesDataModule, NuScenesSamples
+    from datamodules.datamodule import NuScenesDataModule
+    from datamodules.samples import NuScenesSamples
 
     if isinstance(source, (str, Path)):
         dm = NuScenesDataModule(str(source), version, num_workers=0, generate_if_missing=False)

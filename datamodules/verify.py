@@ -29,11 +29,10 @@ from datamodules.nuscenes_reader import (
     REQUIRED_FIELDS,
     TABLES,
     DatasetFormatError,
-    can_bus_file,
-    load_can_bus,
     read_table,
     safe_path,
 )
+from datamodules.scene_files import can_bus_file, load_can_bus
 from datamodules.spec import CAMERA_NAMES
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")

@@ -38,8 +38,9 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from datamodules.datamodule import NuScenesDataModule, collate_samples
+from datamodules.datamodule import NuScenesDataModule
 from datamodules.rig import camera_rig
+from datamodules.samples import collate_samples
 from datamodules.spec import DEFAULT_IMAGE_SIZE, KEYFRAME_HZ
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors

@@ -77,7 +77,7 @@ class _Scenes:
     [([4], 2, [0]), ([4, 4], 2, None), ([4, 4], 3, [1]), ([3, 3, 3], 2, None), ([4], 1, None)],
 )
 def test_val_check_names_the_ranks_left_without_a_batch(lengths, world, empty):
-    from datamodules.datamodule import SceneBlockSampler
+    from datamodules.samplers import SceneBlockSampler
 
     dataset = _Scenes(lengths)
     if empty is None:

@@ -5,7 +5,7 @@ twice in one process after other work has moved every global random stream: para
 optimizer state and DWAA state must be equal; a third run with another seed must differ (the
 seed is what fixes them). ``ma2t fit`` runs with deterministic algorithms where torch has them
 (``trainer.deterministic: warn``, the CLI's default), and every loader worker is seeded from
-the run's seed, its rank and its number (``datamodules.datamodule.seed_worker``).
+the run's seed, its rank and its number (``datamodules.loaders.seed_worker``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The run is killed with SIGKILL (no chance to save anything at exit), so only the
 ``last.ckpt`` of step 3, inside the first epoch of 4 batches, is left. Resuming from it must start
 at global step 3 with the checkpoint's DWAA state (a half-filled window) and, on CPU with a fixed
 seed, end bit-identical to a run that was never interrupted: the train loader's place in the
-epoch is part of the checkpoint (``datamodules.datamodule.ResumableLoader``). The PGD random
+epoch is part of the checkpoint (``datamodules.loaders.ResumableLoader``). The PGD random
 start of step t is seeded by (seed, t, rank) (``DrivingModule._attack_seed``), so a resumed run
 draws the same noise.
 
@@ -38,7 +38,8 @@ import torch
 from lightning.pytorch.trainer.connectors.signal_connector import _HandlersCompose
 
 from callbacks.dwaa import DWAA
-from datamodules.datamodule import ResumableLoader, ResumableSampler
+from datamodules.loaders import ResumableLoader
+from datamodules.samplers import ResumableSampler
 from ma2t_pl import resume
 from ma2t_pl.cli import main
 

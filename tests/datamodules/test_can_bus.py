@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from datamodules import targets
-from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables, can_bus_file
+from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables
 from datamodules.nuscenes_writer import write_dataroot
+from datamodules.scene_files import can_bus_file
 from datamodules.scene_types import CanPose
 from datamodules.spec import BEVGrid
 from datamodules.world import SIM_HZ, generate_scene

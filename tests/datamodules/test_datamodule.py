@@ -7,7 +7,8 @@ import torch
 from lightning.pytorch import Trainer
 
 from datamodules import spec
-from datamodules.datamodule import NuScenesDataModule, SceneBlockSampler
+from datamodules.datamodule import NuScenesDataModule
+from datamodules.samplers import SceneBlockSampler
 
 B, N, A, V = 4, len(spec.CAMERA_NAMES), spec.MAX_AGENTS, spec.MAX_MAP_VECTORS
 HB, WB = spec.DEFAULT_BEV_GRID.shape

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from datamodules.agents import Simulation
-from datamodules.nuscenes_reader import synthetic_file
 from datamodules.render import DEFAULT_LIGHTING, GroundTexture, Renderer
 from datamodules.rig import yaw_matrix
 from datamodules.scenarios import CAMERA_TAGS, CATALOGUE
+from datamodules.scene_files import synthetic_file
 from datamodules.scene_types import AgentState, Frame, Prop
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, STOP_RULE_NAMES
 from datamodules.traffic_control import GREEN, RED, STOP_SIGN, YELLOW, SignalPlan
@@ -219,7 +219,8 @@ def test_the_batch_carries_the_labels_in_the_lidar_frame(small_dataroot: Path, t
 
 
 def test_a_bad_label_file_is_refused_naming_the_file_and_field(small_dataroot: Path, tmp_path):
-    from datamodules.nuscenes_reader import DatasetFormatError, load_scenario_labels
+    from datamodules.errors import DatasetFormatError
+    from datamodules.scene_files import load_scenario_labels
 
     scene = json.loads((small_dataroot / "v1.0-mini" / "scene.json").read_text())[0]
     doc = json.loads(synthetic_file(small_dataroot, scene["name"]).read_text())

@@ -8,7 +8,7 @@ from lightning.pytorch import Trainer
 from torch import Tensor
 from torch.utils.data import DataLoader
 
-from datamodules.datamodule import collate_samples
+from datamodules.samples import collate_samples
 from ma2t_pl.evaluation.conditions import (
     CameraShuffle,
     evaluated_indices,

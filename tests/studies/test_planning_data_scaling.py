@@ -7,7 +7,8 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from datamodules.datamodule import NuScenesDataModule, collate_samples
+from datamodules.datamodule import NuScenesDataModule
+from datamodules.samples import collate_samples
 from ma2t_pl.baselines import PLAN_KEYS, gather
 from tests.conftest import SMALL_IMAGE_SIZE
 from tests.studies.loading import load_study
