@@ -119,9 +119,8 @@ def interleaved_times(
     """Seconds of each step in each of ``repeats`` rounds that run every step in turn.
 
     In a round each step runs twice and only the second run is timed: a step that directly
-    follows another method's (a clean step after five PGD iterations) runs about 9 % slower on
-    this CPU, with caches and the allocator set up for the other one, which is not how training
-    runs; the untimed run puts the machine into the state of a run of that method.
+    follows another method's (a clean step after five PGD iterations) runs slower, with caches
+    and the allocator set up for the other one, which is not how training runs; the untimed run puts the machine into the state of a run of that method.
     """
     times: dict[str, list[float]] = {name: [] for name in steps}
     for round_index in range(warmup + repeats):

@@ -1,7 +1,7 @@
 """A rule-based planner that drives this world's own rule behind what a perfect detector sees.
 
 ``ego_predictability.py`` shows that the IDM behind the one obstacle the ego's simulated driver
-reacts to, along the ego's true route, beats the blind planner by about 28 %. A camera model
+reacts to, along the ego's true route, beats the blind planner. A camera model
 never gets that obstacle from the simulator: it gets boxes. This planner (PDM-style: Dauner et
 al. 2023 drive the IDM along the route's centreline) takes the *true* boxes of the dataset
 (``gt_boxes``: every annotated agent inside the BEV grid, with its velocity), finds the nearest

@@ -21,11 +21,9 @@ not offered.
 
 Iterations: :data:`APGD_STEPS` (100) and one restart by default, AutoAttack's own setting. The
 schedule is made for that horizon: at 5 to 50 iterations its first steps of ``2 eps`` bounce
-between corners of the ball and the halvings come too late: on small untrained UniAD-mini and
-VAD-mini models it did less damage than PGD with Madry's steps and the same iteration count in
-22 of 40 cases (two models, two batches, both objectives, 5 to 50 steps), by up to 7 %; at 100
-iterations it did more in all 8 cases, by 1.8 % on average
-(``tests/evaluation/test_apgd_strength.py``).
+between corners of the ball and the halvings come too late, so on small models it can do less
+damage than PGD with Madry's steps and the same iteration count; at 100 iterations
+``tests/evaluation/test_apgd_strength.py`` requires it to do at least PGD's damage.
 """
 
 from __future__ import annotations
