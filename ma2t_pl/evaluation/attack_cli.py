@@ -100,9 +100,9 @@ def data_module(ns: argparse.Namespace) -> Any:
 
 
 def uap_main(ns: argparse.Namespace, parser: argparse.ArgumentParser) -> UniversalPerturbation:
-    from datamodules.datamodule import collate_samples
+    from datamodules.samples import collate_samples
+    from ma2t_pl.checkpoints import load_model
     from ma2t_pl.evaluation.cli import model_section
-    from ma2t_pl.evaluation.runner import load_model
 
     if not ns.ckpt.is_file():
         parser.error(f"--ckpt {ns.ckpt}: no such checkpoint file")

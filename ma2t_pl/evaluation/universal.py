@@ -44,9 +44,10 @@ from torch import Tensor
 from tqdm import tqdm
 
 from ma2t_pl.adversary.attack_mode import attack_mode
+from ma2t_pl.adversary.budget import PointBudget
 from ma2t_pl.adversary.norms import per_sample_norm
 from ma2t_pl.evaluation.objectives import plan_l2_per_sample, slice_batch
-from ma2t_pl.evaluation.threat import IMAGE_POINT, ImageBudget, default_image_eps
+from ma2t_pl.evaluation.threat import IMAGE_POINT, default_image_eps
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.randomness import generator
 
@@ -88,10 +89,10 @@ class UAPSettings:
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"UAP {name} must be a finite number > 0, got {value!r}")
 
-    def budget(self, image_shape: tuple[int, ...]) -> ImageBudget:
+    def budget(self, image_shape: tuple[int, ...]) -> PointBudget:
         """The ball of one sample's images ``[N, 3, H, W]``."""
         eps = self.eps if self.eps is not None else default_image_eps(self.norm, image_shape)
-        return ImageBudget(self.norm, float(eps))  # type: ignore[arg-type]
+        return PointBudget(self.norm, float(eps))  # type: ignore[arg-type]
 
     def step(self, eps: float) -> float:
         return self.step_size if self.step_size is not None else STEP_FRACTION * eps
@@ -150,7 +151,7 @@ def learn_uap(
     collate: Any,
     settings: UAPSettings,
     progress: bool = True,
-) -> tuple[Tensor, ImageBudget, list[float]]:
+) -> tuple[Tensor, PointBudget, list[float]]:
     """The UAP of ``model`` on ``dataset`` (samples of the spec layout, batched by ``collate``):
     ``(delta [N, 3, H, W], its budget, the objective of every minibatch before its step)``."""
     if len(dataset) == 0:
@@ -177,7 +178,7 @@ def learn_uap(
     return delta, budget, history
 
 
-def random_perturbation(shape: tuple[int, ...], budget: ImageBudget, seed: int) -> Tensor:
+def random_perturbation(shape: tuple[int, ...], budget: PointBudget, seed: int) -> Tensor:
     """Random noise on the budget's sphere, the baseline a UAP must beat: l-inf a random corner
     ``eps x sign``, l2 a uniform direction of length ``eps``."""
     gen = generator(seed, torch.device("cpu"))

@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from datamodules.datamodule import NuScenesDataModule
+from ma2t_pl.adversary import PointBudget
+from ma2t_pl.checkpoints import load_model
 from ma2t_pl.cli import main
-from ma2t_pl.evaluation.runner import load_model
-from ma2t_pl.evaluation.threat import ImageBudget, default_image_eps
+from ma2t_pl.evaluation.threat import default_image_eps
 from ma2t_pl.evaluation.universal import (
     load_uap,
     mean_plan_l2,
@@ -69,7 +70,7 @@ def test_the_uap_keeps_its_budget_and_beats_random_noise_on_held_out_frames(
     )  # fmt: skip
     dm.setup("fit")
     clean, n = mean_plan_l2(model, dm.val_dataloader(), None)
-    noise = random_perturbation(SHAPE, ImageBudget(norm, uap.eps), seed=0)
+    noise = random_perturbation(SHAPE, PointBudget(norm, uap.eps), seed=0)
     assert torch.linalg.vector_norm(noise.flatten(), ord=p) == pytest.approx(eps, rel=1e-5)
     random_l2, _ = mean_plan_l2(model, dm.val_dataloader(), noise)
     attacked, _ = mean_plan_l2(model, dm.val_dataloader(), uap.delta)
