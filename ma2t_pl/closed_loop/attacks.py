@@ -268,14 +268,16 @@ class PGDCameras(CameraAttack):
         import torch
 
         from ma2t_pl.adversary.attack_mode import attack_mode
+        from ma2t_pl.adversary.budget import PointBudget
+        from ma2t_pl.adversary.schedules import DEFAULT_STEP_RULE
         from ma2t_pl.closed_loop.policies import ExpertPolicy
-        from ma2t_pl.evaluation.threat import IMAGE_POINT, ImageBudget
-        from ma2t_pl.evaluation.white_box import DEFAULT_STEP_RULE, ascend, step_size
+        from ma2t_pl.evaluation.threat import IMAGE_POINT
+        from ma2t_pl.evaluation.white_box import ascend
 
         clean = batch["img"]
         reference = torch.as_tensor(ExpertPolicy().plan(obs), dtype=clean.dtype)[None]
-        budget = ImageBudget(self.norm, self.eps)  # type: ignore[arg-type]
-        norm = budget.make_norm(step_size(self.eps, self.steps, DEFAULT_STEP_RULE))
+        budget = PointBudget(self.norm, self.eps)  # type: ignore[arg-type]
+        norm = budget.make_norm(budget.step(self.steps, DEFAULT_STEP_RULE))
         with attack_mode(model):
             evaluate = plan_error_evaluator(model, batch, reference)
             worst, _ = ascend(

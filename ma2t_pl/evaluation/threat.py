@@ -67,10 +67,6 @@ def parse_eps(text: str) -> float:
     return value
 
 
-ImageBudget = PointBudget
-"""The name ``ma2t_pl.closed_loop.attacks`` imports the image budget by: the one budget class."""
-
-
 def default_image_budget(norm: NormName, img: Tensor) -> PointBudget:
     """The evaluation default of ``norm`` for a batch of images ``[B, N, 3, H, W]``."""
     return PointBudget(norm, default_image_eps(norm, tuple(img.shape[1:])))
