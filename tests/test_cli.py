@@ -79,10 +79,22 @@ def test_temporal_config_trains_one_step_on_three_keyframes(
     assert cli.model.model.temporal_fusion is not None and cli.datamodule.history == 2
 
 
-@pytest.mark.parametrize("method", ["ma2t", "fat", "p1", "p2", "pinf"])
-@pytest.mark.parametrize("model", ["uniad_mini", "vad_mini"])
+# CI runs one config per training path (module-wise PGD, FGSM 50/50, image-only PGD) and both
+# models; the other norms share the image-only path (tests/adversary covers each norm).
+CI_FINETUNING = {("uniad_mini", "ma2t"), ("uniad_mini", "fat"), ("vad_mini", "pinf")}
+
+
+@pytest.mark.parametrize(
+    ("model", "method"),
+    [
+        (model, method) if (model, method) in CI_FINETUNING
+        else pytest.param(model, method, marks=pytest.mark.slow)
+        for model in ("uniad_mini", "vad_mini")
+        for method in ("ma2t", "fat", "p1", "p2", "pinf")
+    ],
+)  # fmt: skip
 def test_every_finetuning_config_runs_one_step(
-    vanilla_checkpoints: dict, small_dataroot: Path, tmp_path: Path, method: str, model: str
+    vanilla_checkpoints: dict, small_dataroot: Path, tmp_path: Path, model: str, method: str
 ):
     cli = main(fit_args(f"{method}_{model}.yaml", small_dataroot, tmp_path))
     assert cli.trainer.global_step == 1

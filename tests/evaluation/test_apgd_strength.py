@@ -39,7 +39,7 @@ def compare(model: torch.nn.Module, batch: dict, objective: str) -> dict[str, fl
     return damage
 
 
-@pytest.mark.parametrize("objective", ["total", "plan"])
+@pytest.mark.parametrize("objective", ["total", pytest.param("plan", marks=pytest.mark.slow)])
 def test_apgd_does_at_least_pgds_damage_on_uniad_mini(objective):
     damage = compare(
         tiny("uniad"), make_batch(batch_size=1, image_size=(32, 18), seed=1), objective

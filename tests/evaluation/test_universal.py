@@ -45,7 +45,7 @@ def learn(surrogate, root: Path, out: Path, *extra: str, cache: Path | None = No
     return out
 
 
-@pytest.mark.parametrize("norm", ["linf", "l2"])
+@pytest.mark.parametrize("norm", ["linf", pytest.param("l2", marks=pytest.mark.slow)])
 def test_the_uap_keeps_its_budget_and_beats_random_noise_on_held_out_frames(
     surrogate, small_dataroot: Path, tmp_path: Path, norm: str
 ):

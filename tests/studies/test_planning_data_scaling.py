@@ -52,6 +52,7 @@ def test_grey_image_dataroot_has_the_rendered_ones_planning_targets(small_dataro
     assert ours["frame_index"].tolist() == [0, 1, 2, 3]
 
 
+@pytest.mark.slow  # a study's whole report; its features are tested above
 def test_scaling_report_fits_each_size_on_its_first_scenes():
     train, val = _planning_data(6), _planning_data(2, seed=1)
     for data in (train, val):

@@ -68,6 +68,7 @@ def test_stop_line_features_read_the_distance_ahead_and_the_rule():
     assert feats.tolist() == [[0.5, 1.0, 0.0], [0.0, 0.0, 0.0]]
 
 
+@pytest.mark.slow  # a study's whole report; its features are tested above
 def test_headroom_report_fits_every_planner_and_compares_with_blind():
     script = load_study("planning_headroom")
     train, val = _planning_data(5), _planning_data(2, seed=1)
