@@ -23,6 +23,7 @@ import numpy as np
 
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
 from datamodules.maneuvers import LANE_CONFLICT_RADIUS, SHIFT_LENGTH, Gate, gate_for, shifted_path
+from datamodules.placement import Placement
 from datamodules.roads import (
     APPROACH,
     ONCOMING_ARM,
@@ -98,23 +99,16 @@ def plan(rng: np.random.Generator) -> Plan:
     return Plan(exit_, obstacle, bool(rng.random() < ONCOMING_P))
 
 
-def place(
-    sp: Any,
-    layout: Layout,
-    controls: list[StopControl],
-    ego: Actor,
-    cruise: float,
-    reach: float,
-    planned: Plan,
-) -> list[Manoeuvre]:
-    """The ``planned`` manoeuvres that fit the scene, placed into spawner ``sp``'s traffic."""
+def place(scene: Placement, reach: float, planned: Plan) -> list[Manoeuvre]:
+    """The ``planned`` manoeuvres that fit the scene, placed into its spawner's traffic."""
+    sp, layout, ego = scene.spawner, scene.layout, scene.ego
     placed = []
     if planned.parking_exit and ego.path is layout.forward_lanes[0]:
-        placed.append(_parking_exit(sp, layout, ego, cruise))
+        placed.append(_parking_exit(sp, layout, ego, scene.cruise))
     if planned.obstacle:
         placed.append(_obstacle(sp, layout, ego, reach))
     if planned.oncoming:
-        placed.append(_unprotected_left(sp, layout, controls, ego, reach))
+        placed.append(_unprotected_left(sp, layout, scene.controls, ego, reach))
     return [m for m in placed if m is not None]
 
 

@@ -35,6 +35,7 @@ import numpy as np
 from datamodules import maneuver_scenarios
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
 from datamodules.maneuver_scenarios import Manoeuvre
+from datamodules.placement import Placement
 from datamodules.roads import PATH_STEP, Layout, resample
 from datamodules.scene_types import SampleScenario
 from datamodules.spec import STOP_RULE_NAMES, STOP_RULE_RED_LIGHT, STOP_RULE_STOP_SIGN
@@ -89,20 +90,17 @@ def _ahead(ego: Actor, controls: list[StopControl], reach: float) -> list[StopCo
 
 
 def place(
-    sp: Any,
-    layout: Layout,
-    controls: list[StopControl],
-    ego: Actor,
-    cruise: float,
-    duration: float,
-    planned: maneuver_scenarios.Plan,
+    scene: Placement, duration: float, planned: maneuver_scenarios.Plan
 ) -> tuple[list[str], list[Manoeuvre]]:
-    """Add the scenario actors to spawner ``sp`` (a manoeuvre may also change the ego's path
-    and start); returns the names of the scenarios placed and the manoeuvres among them."""
+    """Add the scenario actors to the scene's spawner (a manoeuvre may also change the ego's
+    path and start); returns the names of the scenarios placed and the manoeuvres among them."""
+    sp, layout, controls, ego, cruise = (
+        scene.spawner, scene.layout, scene.controls, scene.ego, scene.cruise
+    )  # fmt: skip
     rng = sp.rng
     reach = cruise * duration + 10.0
     lane = ego.path
-    manoeuvres = maneuver_scenarios.place(sp, layout, controls, ego, cruise, reach, planned)
+    manoeuvres = maneuver_scenarios.place(scene, reach, planned)
     names = [m.name for m in manoeuvres]
     met = _ahead(ego, controls, reach)
     if any(c.kind == TRAFFIC_LIGHT for c in met):

@@ -17,6 +17,7 @@ import numpy as np
 from datamodules import maneuver_scenarios, scenarios
 from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, ActorState, Simulation
 from datamodules.collisions import box_corners, overlaps
+from datamodules.placement import Placement
 from datamodules.roads import PATH_EXTENSION, PATH_STEP, Layout, Path, build_layout, resample
 from datamodules.scene_types import AgentState, CanPose, Frame, SceneLog
 from datamodules.spec import EGO_LENGTH, EGO_WIDTH, KEYFRAME_HZ, PLAN_STEPS, SAMPLES_PER_SCENE
@@ -361,7 +362,8 @@ def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCEN
     )
     sp.actors.append(ego)
     _populate(sp, layout, ego, cruise, duration)
-    placed, manoeuvres = scenarios.place(sp, layout, controls, ego, cruise, duration, planned)
+    scene = Placement(sp, layout, controls, ego, cruise)
+    placed, manoeuvres = scenarios.place(scene, duration, planned)
     priority = scenarios.priority_traffic(controls, sp.actors)
     gates = maneuver_scenarios.gates(manoeuvres, sp.actors)
     sim = Simulation(sp.actors, controls, priority, gates)

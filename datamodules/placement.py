@@ -1,0 +1,26 @@
+"""The scene the scenario catalogue places its actors into, as the world generator hands it over.
+
+One record for what :func:`datamodules.scenarios.place` and
+:func:`datamodules.maneuver_scenarios.place` both work on, so the two share one signature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from datamodules.agents import Actor
+from datamodules.roads import Layout
+from datamodules.traffic_control import StopControl
+
+
+@dataclass(frozen=True)
+class Placement:
+    """``spawner`` adds actors to the scene (the world's ``_Spawner``: ``rng``, ``actors``);
+    ``ego`` is its first actor, driving at ``cruise`` m/s on ``layout`` with ``controls``."""
+
+    spawner: Any
+    layout: Layout
+    controls: list[StopControl]
+    ego: Actor
+    cruise: float
