@@ -26,6 +26,7 @@ import torch
 from ma2t_pl import checkpoint_io
 from ma2t_pl.checkpoint_io import PARTIAL_PREFIX, CheckpointWriteError, atomic_write
 from ma2t_pl.cli import console_main
+from tests import tiny_fit
 
 REPO = Path(__file__).resolve().parents[1]
 _REAL_WRITE = os.write
@@ -140,7 +141,6 @@ def test_every_fit_uses_the_atomic_io_unless_another_is_configured():
 
 
 # ------------------------------------------------------------ a fit whose disk fills up
-CONFIG = REPO / "configs" / "vanilla_uniad_mini.yaml"
 SAVE_EVERY = 2
 FULL_FROM_STEP = 3  # the disk fills during step 3: the save after step 4 fails
 DISK: FullDisk | None = None
@@ -159,23 +159,12 @@ class FillTheDisk(pl.Callback):
             DISK.free = 4096
 
 
-OVERRIDES = f"""
-trainer:
-  logger: false
-  enable_progress_bar: false
-  enable_model_summary: false
-  limit_val_batches: 0
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {{dirpath: checkpoints, monitor: null, save_top_k: 0, save_last: true,
-                  every_n_train_steps: {SAVE_EVERY}}}
-    - class_path: tests.test_checkpoint_io.FillTheDisk
-model:
-  warmup_steps: 1
-  model:
-    class_path: ma2t_pl.models.UniADMini
-    init_args: {{dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}}
-"""
+OVERRIDES = tiny_fit.overrides(
+    "    - class_path: lightning.pytorch.callbacks.ModelCheckpoint\n"
+    "      init_args: {dirpath: checkpoints, monitor: null, save_top_k: 0, save_last: true,\n"
+    f"                  every_n_train_steps: {SAVE_EVERY}}}\n"
+    "    - class_path: tests.test_checkpoint_io.FillTheDisk\n"
+)
 
 
 def test_a_full_disk_stops_the_fit_with_one_message_and_the_last_checkpoint_resumes(
@@ -184,13 +173,7 @@ def test_a_full_disk_stops_the_fit_with_one_message_and_the_last_checkpoint_resu
     global DISK
     monkeypatch.chdir(tmp_path)
     (tmp_path / "overrides.yaml").write_text(OVERRIDES)
-    args = [
-        "fit", f"--config={CONFIG}", f"--config={tmp_path / 'overrides.yaml'}",
-        f"--data.dataroot={small_dataroot}",
-        "--data.version=v1.0-mini", "--data.val_scenes=1", "--data.batch_size=1",
-        "--data.num_workers=0", f"--data.cache_dir={tmp_path / 'cache'}",
-        "--trainer.max_steps=4", f"--trainer.default_root_dir={tmp_path}",
-    ]  # fmt: skip
+    args = tiny_fit.fit_args("vanilla", small_dataroot, tmp_path, 4, cache=tmp_path / "cache")
     folder = tmp_path / "checkpoints"
     folder.mkdir()
     DISK = FullDisk(folder)

@@ -32,37 +32,27 @@ import pytest
 import torch
 
 from callbacks.dwaa import DWAA
+from tests import tiny_fit
 from tests.test_resume import differences
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIG = REPO / "configs" / "ma2t_uniad_mini.yaml"
 MAX_STEPS = 10
 SAVE_EVERY = 3
 SURVIVOR_EXIT_S = 60.0  # gloo reports the dead peer at once; its collective timeout is 30 min
 HANG_ENV = "MA2T_TEST_HANG"  # "rank:step": that rank waits for its SIGKILL before that step
 DDP_ENV = ("MASTER_ADDR", "MASTER_PORT", "WORLD_SIZE", "NODE_RANK", "LOCAL_RANK", "GROUP_RANK")
 
-OVERRIDES = """
-trainer:
-  logger: false
-  enable_progress_bar: false
-  enable_model_summary: false
-  limit_val_batches: 0
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {{dirpath: checkpoints, monitor: null, save_top_k: 0, save_last: true,
-                  every_n_train_steps: {every}}}
-    - class_path: callbacks.DWAA
-      init_args: {{interval: 4}}
-    - class_path: tests.test_ddp_resume.RankRecorder
-      init_args: {{out: {out}}}
-model:
-  init_checkpoint: null
-  warmup_steps: 1
-  model:
-    class_path: ma2t_pl.models.UniADMini
-    init_args: {{dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}}
-"""
+
+def overrides(out: Path) -> str:
+    return tiny_fit.overrides(
+        "    - class_path: lightning.pytorch.callbacks.ModelCheckpoint\n"
+        "      init_args: {dirpath: checkpoints, monitor: null, save_top_k: 0, save_last: true,\n"
+        f"                  every_n_train_steps: {SAVE_EVERY}}}\n"
+        "    - class_path: callbacks.DWAA\n"
+        "      init_args: {interval: 4}\n"
+        "    - class_path: tests.test_ddp_resume.RankRecorder\n"
+        f"      init_args: {{out: {out}}}\n"
+    )
 
 
 class RankRecorder(pl.Callback):
@@ -97,15 +87,10 @@ class RankRecorder(pl.Callback):
 
 
 def fit_command(root: Path, run: Path, resume: bool) -> list[str]:
-    (run / "overrides.yaml").write_text(OVERRIDES.format(every=SAVE_EVERY, out=run))
+    (run / "overrides.yaml").write_text(overrides(run))
     args = [
-        sys.executable, "-m", "ma2t_pl", "fit", f"--config={CONFIG}",
-        f"--config={run / 'overrides.yaml'}", "--model.adversary.steps=1",
-        f"--data.dataroot={root}", "--data.version=v1.0-mini", "--data.val_scenes=1",
-        "--data.batch_size=1", "--data.num_workers=0", f"--data.cache_dir={run.parent / 'cache'}",
-        f"--trainer.max_steps={MAX_STEPS}", "--trainer.max_epochs=-1",
-        f"--trainer.default_root_dir={run}", "--trainer.accelerator=cpu",
-        "--trainer.strategy=ddp", "--trainer.devices=2",
+        sys.executable, "-m", "ma2t_pl", *tiny_fit.fit_args("ma2t", root, run, MAX_STEPS),
+        "--trainer.accelerator=cpu", "--trainer.strategy=ddp", "--trainer.devices=2",
     ]  # fmt: skip
     return [*args, "--ckpt_path=last"] if resume else args
 

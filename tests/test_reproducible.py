@@ -21,24 +21,9 @@ import torch
 
 from callbacks.dwaa import DWAA
 from ma2t_pl.cli import main
+from tests import tiny_fit
 
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "ma2t_uniad_mini.yaml"
-OVERRIDES = """
-trainer:
-  logger: false
-  enable_progress_bar: false
-  enable_model_summary: false
-  limit_val_batches: 0
-  callbacks:
-    - class_path: callbacks.DWAA
-      init_args: {interval: 1}
-model:
-  init_checkpoint: null
-  warmup_steps: 1
-  model:
-    class_path: ma2t_pl.models.UniADMini
-    init_args: {dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}
-"""
+OVERRIDES = tiny_fit.overrides("    - class_path: callbacks.DWAA\n      init_args: {interval: 1}\n")
 
 
 def fit(root: Path, run: Path, seed: int) -> dict[str, Any]:
@@ -50,16 +35,8 @@ def fit(root: Path, run: Path, seed: int) -> dict[str, Any]:
     old = Path.cwd()
     os.chdir(run)
     try:
-        cli = main(
-            [
-                "fit", f"--config={CONFIG}", f"--config={run / 'overrides.yaml'}",
-                f"--seed_everything={seed}", "--model.adversary.steps=1",
-                f"--data.dataroot={root}", "--data.version=v1.0-mini", "--data.val_scenes=1",
-                "--data.batch_size=2", "--data.num_workers=2",
-                f"--data.cache_dir={run.parent / 'cache'}", "--trainer.max_steps=3",
-                "--trainer.max_epochs=-1", f"--trainer.default_root_dir={run}",
-            ]
-        )  # fmt: skip
+        args = tiny_fit.fit_args("ma2t", root, run, 3, batch_size=2, num_workers=2)
+        cli = main([*args, f"--seed_everything={seed}"])
     finally:
         os.chdir(old)
     assert torch.are_deterministic_algorithms_enabled()

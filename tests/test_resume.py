@@ -42,18 +42,12 @@ from datamodules.loaders import ResumableLoader
 from datamodules.samplers import ResumableSampler
 from ma2t_pl import resume
 from ma2t_pl.cli import main
+from tests import tiny_fit
 
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "ma2t_uniad_mini.yaml"
 MAX_STEPS = 6
 KILL_AFTER_STEP = 3
 
-OVERRIDES = f"""
-trainer:
-  logger: false
-  enable_progress_bar: false
-  enable_model_summary: false
-  limit_val_batches: 0
-  callbacks:
+CALLBACKS = f"""\
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: checkpoints
@@ -75,13 +69,8 @@ trainer:
     - class_path: tests.test_resume.RecordBatches
     - class_path: tests.test_resume.RequeueSignalMidStep
     - class_path: tests.test_resume.HangForTheKill
-model:
-  init_checkpoint: null
-  warmup_steps: 1
-  model:
-    class_path: ma2t_pl.models.UniADMini
-    init_args: {{dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}}
 """
+OVERRIDES = tiny_fit.overrides(CALLBACKS)
 
 
 HANG_ENV = "MA2T_TEST_HANG_AT_STEP"
@@ -149,20 +138,7 @@ class RequeueSignalMidStep(pl.Callback):
 
 def fit_args(root: Path, run: Path) -> list[str]:
     (run / "overrides.yaml").write_text(OVERRIDES)
-    return [
-        "fit",
-        f"--config={CONFIG}",
-        f"--config={run / 'overrides.yaml'}",
-        "--model.adversary.steps=1",
-        f"--data.dataroot={root}",
-        "--data.version=v1.0-mini",
-        "--data.val_scenes=1",
-        "--data.batch_size=1",  # 4 train samples: 4 batches per epoch
-        "--data.num_workers=0",
-        f"--data.cache_dir={run.parent / 'cache'}",
-        f"--trainer.max_steps={MAX_STEPS}",
-        f"--trainer.default_root_dir={run}",
-    ]
+    return tiny_fit.fit_args("ma2t", root, run, MAX_STEPS)  # 4 train samples: 4 batches an epoch
 
 
 def in_dir(folder: Path, args: list[str]) -> Any:
@@ -488,13 +464,7 @@ class KillTestRecorder(pl.Callback):
 
 def start_fit(root: Path, run: Path, resume_from_last: bool) -> subprocess.Popen:
     (run / "overrides.yaml").write_text(KILL_OVERRIDES.format(out=run))
-    args = [
-        "fit", f"--config={CONFIG}", f"--config={run / 'overrides.yaml'}",
-        "--model.adversary.steps=1", f"--data.dataroot={root}", "--data.version=v1.0-mini",
-        "--data.val_scenes=1", "--data.batch_size=1", "--data.num_workers=0",
-        f"--data.cache_dir={run.parent / 'cache'}", f"--trainer.max_steps={KILL_MAX_STEPS}",
-        "--trainer.max_epochs=-1", f"--trainer.default_root_dir={run}",
-    ]  # fmt: skip
+    args = tiny_fit.fit_args("ma2t", root, run, KILL_MAX_STEPS)
     if resume_from_last:
         args.append("--ckpt_path=last")
     repo = Path(__file__).resolve().parents[1]

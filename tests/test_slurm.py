@@ -24,6 +24,7 @@ import pytest
 import torch
 
 from callbacks.dwaa import DWAA
+from tests import tiny_fit
 
 pytestmark = [
     pytest.mark.slow,
@@ -60,27 +61,16 @@ class RecordRun(pl.Callback):
 
 
 def overrides(out: Path) -> str:
-    return f"""
-trainer:
-  logger: false
-  enable_progress_bar: false
-  enable_model_summary: false
-  limit_val_batches: 0
-  max_epochs: -1
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {{dirpath: {out / "checkpoints"}, monitor: null, save_top_k: 0, save_last: true}}
-    - class_path: callbacks.DWAA
-      init_args: {{interval: 2}}
-    - class_path: tests.test_slurm.RecordRun
-      init_args: {{out: {out}}}
-model:
-  init_checkpoint: null
-  warmup_steps: 1
-  model:
-    class_path: ma2t_pl.models.UniADMini
-    init_args: {{dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}}
-"""
+    return tiny_fit.overrides(
+        "    - class_path: lightning.pytorch.callbacks.ModelCheckpoint\n"
+        f"      init_args: {{dirpath: {out / 'checkpoints'}, monitor: null, save_top_k: 0, "
+        "save_last: true}\n"
+        "    - class_path: callbacks.DWAA\n"
+        "      init_args: {interval: 2}\n"
+        "    - class_path: tests.test_slurm.RecordRun\n"
+        f"      init_args: {{out: {out}}}\n",
+        trainer="  max_epochs: -1\n",
+    )
 
 
 def squeue_state(job: str) -> str:

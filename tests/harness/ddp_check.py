@@ -34,9 +34,9 @@ sys.path[:0] = [str(REPO), str(Path(__file__).resolve().parent)]
 
 from callbacks.dwaa import DWAA  # noqa: E402
 from ma2t_pl.cli import main  # noqa: E402
+from tests import tiny_fit  # noqa: E402
 
 MODES = ("ma2t", "pinf", "vanilla")
-TINY_MODEL = "{dim: 8, bev_size: [8, 8], num_queries: 8, num_map_queries: 4, modes: 2}"
 
 
 def overrides(mode: str, workdir: Path, interval: int) -> str:
@@ -46,24 +46,13 @@ def overrides(mode: str, workdir: Path, interval: int) -> str:
         if mode == "ma2t"
         else ""
     )
-    return f"""
-trainer:
-  logger: false
-  enable_progress_bar: false
-  enable_model_summary: false
-  limit_val_batches: 0
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {{dirpath: {workdir / mode / "checkpoints"}, monitor: null, save_top_k: 0}}
-{dwaa}    - class_path: ddp_check.CrossRankCheck
-      init_args: {{out: {workdir / mode}}}
-model:
-  init_checkpoint: null
-  warmup_steps: 1
-  model:
-    class_path: ma2t_pl.models.UniADMini
-    init_args: {TINY_MODEL}
-"""
+    return tiny_fit.overrides(
+        "    - class_path: lightning.pytorch.callbacks.ModelCheckpoint\n"
+        f"      init_args: {{dirpath: {workdir / mode / 'checkpoints'}, monitor: null, "
+        "save_top_k: 0}\n"
+        f"{dwaa}    - class_path: ddp_check.CrossRankCheck\n"
+        f"      init_args: {{out: {workdir / mode}}}\n"
+    )
 
 
 class CrossRankCheck(pl.Callback):
