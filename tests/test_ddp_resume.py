@@ -31,9 +31,8 @@ import lightning.pytorch as pl
 import pytest
 import torch
 
-from callbacks.dwaa import DWAA
 from tests import tiny_fit
-from tests.test_resume import differences
+from tests.test_resume import differences, end_state
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_STEPS = 10
@@ -75,15 +74,7 @@ class RankRecorder(pl.Callback):
             time.sleep(3600)
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: Any) -> None:
-        state = {
-            "step": trainer.global_step,
-            "weights": pl_module.model.state_dict(),
-            "optimizer": trainer.optimizers[0].state_dict(),
-            "scheduler": trainer.lr_scheduler_configs[0].scheduler.state_dict(),
-            "dwaa": next(c for c in trainer.callbacks if isinstance(c, DWAA)).state_dict(),
-            "loss_weights": dict(pl_module.loss_weights),
-        }
-        torch.save(state, self.out / f"final_rank{trainer.global_rank}.pt")
+        torch.save(end_state(trainer, pl_module), self.out / f"final_rank{trainer.global_rank}.pt")
 
 
 def fit_command(root: Path, run: Path, resume: bool) -> list[str]:

@@ -205,6 +205,18 @@ def training_state(cli: Any) -> dict[str, Any]:
     }
 
 
+def end_state(trainer: pl.Trainer, pl_module: Any) -> dict[str, Any]:
+    """What a fit run in a subprocess ends with that its continuation depends on, to save."""
+    return {
+        "step": trainer.global_step,
+        "weights": pl_module.model.state_dict(),
+        "optimizer": trainer.optimizers[0].state_dict(),
+        "scheduler": trainer.lr_scheduler_configs[0].scheduler.state_dict(),
+        "dwaa": next(c for c in trainer.callbacks if isinstance(c, DWAA)).state_dict(),
+        "loss_weights": dict(pl_module.loss_weights),
+    }
+
+
 def differences(a: Any, b: Any, where: str = "") -> list[str]:
     """Where two nested states differ (tensors compared bit for bit, dtype and shape included)."""
     if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
@@ -451,15 +463,7 @@ class KillTestRecorder(pl.Callback):
             f.write(json.dumps(record) + "\n")
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: Any) -> None:
-        state = {
-            "step": trainer.global_step,
-            "weights": pl_module.model.state_dict(),
-            "optimizer": trainer.optimizers[0].state_dict(),
-            "scheduler": trainer.lr_scheduler_configs[0].scheduler.state_dict(),
-            "dwaa": next(c for c in trainer.callbacks if isinstance(c, DWAA)).state_dict(),
-            "loss_weights": dict(pl_module.loss_weights),
-        }
-        torch.save(state, self.out / "final.pt")
+        torch.save(end_state(trainer, pl_module), self.out / "final.pt")
 
 
 def start_fit(root: Path, run: Path, resume_from_last: bool) -> subprocess.Popen:
