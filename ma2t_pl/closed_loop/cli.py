@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from datamodules.spec import CAMERA_NAMES
+from ma2t_pl.cli_types import positive_int
 from ma2t_pl.closed_loop.attacks import CameraAttackSpec, parse_attack
 from ma2t_pl.closed_loop.routes import ROUTE_SEED, ROUTE_SETS, select_routes
 from ma2t_pl.closed_loop.runner import (
@@ -35,16 +36,6 @@ from ma2t_pl.closed_loop.runner import (
 from ma2t_pl.closed_loop.scoring import results_to_json
 
 BLIND_FILE = "blind_planner.pt"
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
-    return value
 
 
 def closed_loop_parser() -> argparse.ArgumentParser:
@@ -86,7 +77,7 @@ def closed_loop_parser() -> argparse.ArgumentParser:
         "corruption:NAME[:SEVERITY]; the reference rows are never attacked",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the attacks' random draws")
-    p.add_argument("--workers", type=_positive, default=2, help="routes run in parallel")
+    p.add_argument("--workers", type=positive_int, default=2, help="routes run in parallel")
     p.add_argument("--gif", nargs="+", default=[], help="route id(s) to animate for every row")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -13,6 +13,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from ma2t_pl.cli_types import positive_int
 from ma2t_pl.evaluation.threat import parse_eps
 from ma2t_pl.evaluation.universal import (
     DEFAULT_UAP_STEPS,
@@ -26,16 +27,6 @@ from ma2t_pl.evaluation.universal import (
     random_perturbation,
     save_uap,
 )
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
-    return value
 
 
 def _eps(text: str) -> float:
@@ -67,8 +58,8 @@ def attack_parser() -> argparse.ArgumentParser:
         help="budget in [0, 1] pixels over all cameras, e.g. 8/255 (default: l-inf 8/255, l2 "
         "the evaluation's l2 budget for the image size)",
     )
-    p.add_argument("--steps", type=_positive, default=DEFAULT_UAP_STEPS, help="minibatch steps")
-    p.add_argument("--batch-size", type=_positive, default=8, help="frames per minibatch")
+    p.add_argument("--steps", type=positive_int, default=DEFAULT_UAP_STEPS, help="minibatch steps")
+    p.add_argument("--batch-size", type=positive_int, default=8, help="frames per minibatch")
     p.add_argument("--step-size", type=_eps, default=None, help="step (default eps / 10)")
     p.add_argument("--objective", default="plan_l2", choices=UAP_OBJECTIVES)
     p.add_argument("--seed", type=int, default=0, help="order of the minibatches")
@@ -77,9 +68,9 @@ def attack_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataroot", default=None, help="data.dataroot (default: the config's)")
     p.add_argument("--version", default=None, help="data.version")
     p.add_argument("--cache-dir", default=None, help="data.cache_dir")
-    p.add_argument("--val-scenes", type=_positive, default=None, help="data.val_scenes")
+    p.add_argument("--val-scenes", type=positive_int, default=None, help="data.val_scenes")
     p.add_argument(
-        "--val-stride", type=_positive, default=None, help="every k-th held-out sample (1)"
+        "--val-stride", type=positive_int, default=None, help="every k-th held-out sample (1)"
     )
     return parser
 

@@ -19,6 +19,7 @@ from lightning.fabric.utilities.rank_zero import rank_zero_only
 
 from ma2t_pl.adversary.schedules import STEP_RULES
 from ma2t_pl.checkpoints import class_path
+from ma2t_pl.cli_types import positive_int
 from ma2t_pl.evaluation.naming import unique_names
 from ma2t_pl.evaluation.objectives import OBJECTIVES
 from ma2t_pl.evaluation.report import write_report, write_tables
@@ -38,13 +39,6 @@ DATA_OPTIONS = (
     "cache_dir",
 )
 INT_OPTIONS = ("val_scenes", "val_stride", "batch_size", "num_workers")
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
-    return value
 
 
 def evaluate_parser() -> argparse.ArgumentParser:
@@ -70,11 +64,11 @@ def evaluate_parser() -> argparse.ArgumentParser:
         choices=STEP_RULES,
         help="PGD step rule: madry (2.5 eps/K, K=10, the default) or paper (eps/K, K=5)",
     )
-    p.add_argument("--steps", type=_positive, default=None, help="PGD steps K (protocol's)")
-    p.add_argument("--apgd-steps", type=_positive, default=None, help="APGD iterations (100)")
-    p.add_argument("--restarts", type=_positive, default=None, help="restarts (5, APGD 1)")
-    p.add_argument("--square-queries", type=_positive, default=None, help="Square query budget")
-    p.add_argument("--limit-batches", type=_positive, default=None, help="val batches to use")
+    p.add_argument("--steps", type=positive_int, default=None, help="PGD steps K (protocol's)")
+    p.add_argument("--apgd-steps", type=positive_int, default=None, help="APGD iterations (100)")
+    p.add_argument("--restarts", type=positive_int, default=None, help="restarts (5, APGD 1)")
+    p.add_argument("--square-queries", type=positive_int, default=None, help="Square query budget")
+    p.add_argument("--limit-batches", type=positive_int, default=None, help="val batches to use")
     p.add_argument("--transfer-from", type=Path, nargs="+", default=None, help="source ckpt(s)")
     p.add_argument(
         "--sanity",
