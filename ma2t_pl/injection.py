@@ -9,6 +9,8 @@ point, creating it on first use with the tensor's own shape (batch first).
 
 from __future__ import annotations
 
+import functools
+import inspect
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -107,6 +109,17 @@ class EndToEndModel(nn.Module):
         super().__init__()
         self._active_noise: NoiseInjector | None = None
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "__init__" in cls.__dict__:
+            cls.__init__ = _recording_init(cls.__dict__["__init__"])  # type: ignore[method-assign]
+
+    @property
+    def init_args(self) -> dict[str, Any]:
+        """The arguments the model was built with (its outermost ``__init__``, defaults filled
+        in): what a checkpoint records so that the model can be rebuilt without its config."""
+        return dict(self.__dict__.get("_init_args") or {})
+
     def forward(self, batch: Mapping[str, Any], noise: NoiseInjector | None = None) -> ModelOutput:
         with active_noise(self, noise):
             return self.run(batch)
@@ -126,6 +139,28 @@ class EndToEndModel(nn.Module):
         raise KeyError(
             f"unknown injection point {name!r} for {type(self).__name__}; known: {known}"
         )
+
+
+def _recording_init(init: Callable[..., None]) -> Callable[..., None]:
+    """Wrap a subclass's ``__init__`` so that the outermost call records its bound arguments."""
+    signature = inspect.signature(init)
+
+    @functools.wraps(init)
+    def recording_init(self: EndToEndModel, *args: Any, **kwargs: Any) -> None:
+        outermost = "_init_args" not in self.__dict__
+        if outermost:  # a subclass's __init__ calling super().__init__ records nothing more
+            object.__setattr__(self, "_init_args", None)
+        init(self, *args, **kwargs)
+        if outermost:
+            bound = signature.bind(self, *args, **kwargs)
+            bound.apply_defaults()
+            recorded = dict(list(bound.arguments.items())[1:])  # without self
+            for name, param in signature.parameters.items():
+                if param.kind is inspect.Parameter.VAR_KEYWORD:
+                    recorded.update(recorded.pop(name, {}))
+            object.__setattr__(self, "_init_args", recorded)
+
+    return recording_init
 
 
 @contextmanager

@@ -25,7 +25,13 @@ from torch import Tensor
 from ma2t_pl import checkpoint_io
 from ma2t_pl.adversary import AdversaryConfig
 from ma2t_pl.adversary.objectives import weighted_total
-from ma2t_pl.checkpoints import MODEL_CLASS_KEY, class_path, load_model_weights
+from ma2t_pl.checkpoints import (
+    MODEL_CLASS_KEY,
+    MODEL_INIT_KEY,
+    class_path,
+    load_model_weights,
+    recorded_init_args,
+)
 from ma2t_pl.injection import EndToEndModel
 from ma2t_pl.metrics import build_metrics
 from ma2t_pl.randomness import mix_seed
@@ -189,6 +195,7 @@ class DrivingModule(LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint[MODEL_CLASS_KEY] = class_path(self.model)
+        checkpoint[MODEL_INIT_KEY] = recorded_init_args(self.model)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get(MODEL_CLASS_KEY)
