@@ -217,8 +217,7 @@ def closed_loop_table(document: dict[str, Any]) -> str:
     lines += [
         "",
         f"{n} routes ({per}); driving score 0-100, rates in %; an ability's rate is over its "
-        "routes, the mean over the abilities with routes (Bench2Drive's ability_benchmark.py); "
-        "merging, overtaking and give way: the world has no such scenario yet.",
+        "routes, the mean over the abilities with routes (Bench2Drive's ability_benchmark.py).",
     ]
     policies = document.get("meta", {}).get("policies", {})
     if policies:
