@@ -37,6 +37,8 @@ from ma2t_pl.injection import EndToEndModel, InjectionPoint, NoiseInit, NoiseInj
 ValueRange = tuple[float, float] | None
 StepCallback = Callable[[int, Mapping[str, Tensor], Mapping[str, Tensor]], None]
 """Called after each step with (step index, noise after projection and clipping, clean tensors)."""
+Start = Callable[[str, Tensor, Tensor], Tensor]
+"""(point, clean tensor, the random start) -> the start of the ascent at that point."""
 
 
 @dataclass
@@ -140,16 +142,28 @@ def pgd_attack(
     config: AdversaryConfig,
     loss_weights: Mapping[str, float] | None = None,
     on_step: StepCallback | None = None,
+    start: Start | None = None,
 ) -> AttackResult:
     """Maximise the configured objective over the noise of ``config.points``.
 
     ``loss_weights`` are the DWAA module weights of the ``"total"`` objective (None: all ones).
+    ``config.inner_steps`` steps (``steps``, or one for ``fgsm_rs``). ``start`` replaces the
+    random (or zero) start: it gets the point's name, the clean tensor and the random start,
+    and returns the start, which is projected onto the ball and clipped to the value range
+    (the warm-start schedule's stored noise).
     """
+    if config.schedule == "free":
+        raise ValueError(
+            "AdversaryConfig.schedule='free' has no inner loop: its noise is updated by the "
+            "training step's own backward (ma2t_pl.adversary.free), not by pgd_attack"
+        )
     config.validate_for(model)
     norms = config.norms()
     points = list(config.points)
     specs = {name: model.point(name) for name in points}
     init = _random_init(norms, specs) if config.random_start else zeros_init
+    if start is not None:
+        init = _given_start(start, init, norms, specs)
     objectives: list[Tensor] = []
     losses_seen: list[dict[str, Tensor]] = []
     best: tuple[float, dict[str, Tensor]] | None = None
@@ -175,7 +189,7 @@ def pgd_attack(
             forward,
             {},
             norms,
-            config.steps,
+            config.inner_steps,
             value_ranges={name: spec.value_range for name, spec in specs.items()},
             momentum=config.momentum,
             on_step=on_step,
@@ -198,6 +212,21 @@ def _random_init(norms: Mapping[str, Norm], specs: Mapping[str, InjectionPoint])
 
     def init(name: str, x: Tensor) -> Tensor:
         return clip_to_range(norms[name].random_init(x), x, specs[name].value_range)
+
+    return init
+
+
+def _given_start(
+    start: Start,
+    fallback: NoiseInit,
+    norms: Mapping[str, Norm],
+    specs: Mapping[str, InjectionPoint],
+) -> NoiseInit:
+    """The caller's start, kept inside each point's ball and value range."""
+
+    def init(name: str, x: Tensor) -> Tensor:
+        delta = norms[name].project(start(name, x, fallback(name, x)).to(x.dtype))
+        return clip_to_range(delta, x, specs[name].value_range)
 
     return init
 
