@@ -19,12 +19,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from lightning.pytorch import LightningModule
 from torch import Tensor
 
 from ma2t_pl import checkpoint_io
 from ma2t_pl.adversary import AdversaryConfig
 from ma2t_pl.adversary.objectives import weighted_total
+from ma2t_pl.adversary.warm_start import WarmStartStore
 from ma2t_pl.checkpoints import (
     MODEL_CLASS_KEY,
     MODEL_INIT_KEY,
@@ -37,6 +39,9 @@ from ma2t_pl.metrics import build_metrics
 from ma2t_pl.randomness import mix_seed
 from ma2t_pl.resume import DeferredSignal, normalise
 from ma2t_pl.training_step import step_losses
+
+WARM_START_KEY = "ma2t_warm_start"
+"""Checkpoint key of the warm-start schedule's per-sample noise."""
 
 
 class DrivingModule(LightningModule):
@@ -82,6 +87,9 @@ class DrivingModule(LightningModule):
         self.module_names: tuple[str, ...] = tuple(model.module_names)
         self.loss_weights: dict[str, float] = {name: 1.0 for name in self.module_names}
         self.skipped_steps = 0
+        self.warm_start: WarmStartStore | None = None
+        if adversary is not None and adversary.schedule == "warm_start":
+            self.warm_start = WarmStartStore.for_config(adversary)
         self._requeue_signal = DeferredSignal()
         if init_checkpoint is not None:
             load_model_weights(self.model, Path(init_checkpoint))
@@ -96,8 +104,9 @@ class DrivingModule(LightningModule):
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any] | None:
         seed = self._attack_seed() if self.adversary is not None else None
         step = step_losses(
-            self.model, batch, self.loss_weights, self.adversary, self.clean_loss_weight, seed
-        )
+            self.model, batch, self.loss_weights, self.adversary, self.clean_loss_weight, seed,
+            store=self.warm_start, exchange=self._exchange(),
+        )  # fmt: skip
         total, losses, clean_losses = step.total, step.losses, step.clean_losses
 
         if not self._all_ranks_finite(total):
@@ -128,6 +137,18 @@ class DrivingModule(LightningModule):
         base = int(os.environ.get("PL_GLOBAL_SEED", 0))
         rank = self.global_rank if self._trainer is not None else 0
         return mix_seed(base, self.global_step, rank, outer_factor=1_009, bits=63)
+
+    def _exchange(self) -> Any:
+        """Gathers an object from every rank in rank order under DDP (None: one process)."""
+        if self._trainer is None or self.trainer.world_size == 1 or not dist.is_initialized():
+            return None
+
+        def exchange(obj: Any) -> list[Any]:
+            gathered: list[Any] = [None] * dist.get_world_size()
+            dist.all_gather_object(gathered, obj)
+            return gathered
+
+        return exchange
 
     def _all_ranks_finite(self, loss: Tensor) -> bool:
         bad = torch.tensor(0.0 if torch.isfinite(loss) else 1.0, device=loss.device)
@@ -196,6 +217,8 @@ class DrivingModule(LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint[MODEL_CLASS_KEY] = class_path(self.model)
         checkpoint[MODEL_INIT_KEY] = recorded_init_args(self.model)
+        if self.warm_start is not None:
+            checkpoint[WARM_START_KEY] = self.warm_start.state_dict()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get(MODEL_CLASS_KEY)
@@ -204,6 +227,8 @@ class DrivingModule(LightningModule):
                 f"checkpoint holds a {saved}, but the configured model is a "
                 f"{class_path(self.model)}: choose a checkpoint of the same architecture"
             )
+        if self.warm_start is not None and WARM_START_KEY in checkpoint:
+            self.warm_start.load_state_dict(checkpoint[WARM_START_KEY])
         # Lightning reads the loop state after this hook: an end-of-epoch checkpoint resumes
         # at the next epoch's start (ma2t_pl.resume).
         normalise(checkpoint)

@@ -5,6 +5,10 @@ With an adversary: the inner maximisation over the noise at the model's injectio
 (:func:`ma2t_pl.adversary.pgd_attack`, gradients with respect to the noise only), then the
 outer loss ``sum_j W_j L_j`` on the forward with the final noise, optionally mixed with the
 clean loss, ``(1 - c) L_adv + c L_clean``. Without one, the clean loss.
+
+The ``warm_start`` schedule starts the inner loop from each sample's stored noise and stores
+the final noise (:class:`~ma2t_pl.adversary.warm_start.WarmStartStore`); the ``free`` schedule
+has no inner loop and is trained by :mod:`ma2t_pl.adversary.free` instead.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from torch import Tensor
 
 from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
 from ma2t_pl.adversary.objectives import weighted_total
+from ma2t_pl.adversary.warm_start import Exchange, WarmStartStore, sample_ids
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
 from ma2t_pl.randomness import seeded
 
@@ -38,15 +43,29 @@ def step_losses(
     adversary: AdversaryConfig | None = None,
     clean_loss_weight: float = 0.0,
     seed: int | None = None,
+    store: WarmStartStore | None = None,
+    exchange: Exchange | None = None,
 ) -> StepLosses:
     """The losses of one step with module weights ``weights``; ``seed`` fixes the attack's random
-    start (None: the global generator's state)."""
+    start (None: the global generator's state). ``store`` holds the ``warm_start`` schedule's
+    noise (required by it), ``exchange`` shares its updates between DDP ranks."""
     if adversary is None:
         losses = model(batch).losses
         return StepLosses(weighted_total(losses, weights), losses)
+    start, ids = None, []
+    if adversary.schedule == "warm_start":
+        if store is None:
+            raise ValueError(
+                "AdversaryConfig.schedule='warm_start' needs a WarmStartStore (DrivingModule "
+                "makes one)"
+            )
+        ids = sample_ids(batch)
+        start = store.start(ids)
     draw = nullcontext() if seed is None else seeded(seed, batch["img"].device)
     with draw, attack_mode(model, adversary.bn_mode):
-        attack = pgd_attack(model, batch, adversary, weights)
+        attack = pgd_attack(model, batch, adversary, weights, start=start)
+    if start is not None:
+        store.update(ids, attack.noise, exchange)
     noise = NoiseInjector(points=set(attack.noise), noise=attack.noise, requires_grad=False)
     losses = model(batch, noise=noise).losses
     total = weighted_total(losses, weights)

@@ -1,4 +1,5 @@
-"""MA2T, a baseline (Pinf) and vanilla training keep both ranks identical under 2-process DDP.
+"""MA2T, a baseline (Pinf), vanilla training and MA2T with the warm-start schedule keep both
+ranks identical under 2-process DDP (the warm-start noise store included).
 
 Lightning's ``ddp`` relaunches ``sys.argv``, so the fits run in ``tests/harness/ddp_check.py``, started
 here as a subprocess; each rank of each mode reports what it gathered from both ranks.
@@ -31,12 +32,12 @@ def reports(small_dataroot: Path, tmp_path_factory: pytest.TempPathFactory) -> d
     assert done.returncode == 0, done.stderr[-4000:]
     return {
         (mode, rank): json.loads((workdir / f"{mode}_rank{rank}.json").read_text())
-        for mode in ("ma2t", "pinf", "vanilla")
+        for mode in ("ma2t", "pinf", "vanilla", "warm_start")
         for rank in (0, 1)
     }
 
 
-@pytest.mark.parametrize("mode", ["ma2t", "pinf", "vanilla"])
+@pytest.mark.parametrize("mode", ["ma2t", "pinf", "vanilla", "warm_start"])
 @pytest.mark.parametrize("rank", [0, 1])
 def test_both_ranks_end_with_the_same_parameters(reports: dict, mode: str, rank: int):
     report = reports[mode, rank]
@@ -53,6 +54,15 @@ def test_ma2t_ranks_share_moved_dwaa_weights(reports: dict):
         assert report["dwaa_updates"] == 2  # interval 2: updates at steps 4 and 6
         assert report["loss_weights"] != dict.fromkeys(report["loss_weights"], 1.0)
     assert reports["ma2t", 0]["loss_weights"] == reports["ma2t", 1]["loss_weights"]
+
+
+@pytest.mark.parametrize("rank", [0, 1])
+def test_warm_start_store_holds_every_sample_on_both_ranks(reports: dict, rank: int):
+    # batch 2 per rank: each step trains all 4 samples, half on each rank, and a sample moves
+    # between ranks with the epoch's shuffle; each rank must hold all 4, identical bit for bit
+    report = reports["warm_start", rank]
+    assert report["warm_start_samples"] == 4 and report["warm_start_equal"]
+    assert reports["ma2t", rank]["warm_start_samples"] is None
 
 
 @pytest.mark.parametrize("mode", ["pinf", "vanilla"])

@@ -1,7 +1,8 @@
 """Check that every training mode keeps its ranks in step under 2-process CPU (gloo) DDP.
 
 For each mode (``ma2t``: module-wise noise + DWAA, ``pinf``: an image-only baseline,
-``vanilla``: clean) it runs ``ma2t fit`` on the mode's UniAD-mini config, shrunk to a tiny model
+``vanilla``: clean, ``warm_start``: MA2T with the warm-start schedule, whose per-sample noise
+store must also be the same on both ranks) it runs ``ma2t fit`` on the mode's UniAD-mini config, shrunk to a tiny model
 and ``--steps`` optimizer steps (one per epoch: 4 train samples, batch 2 per rank), with ``--trainer.strategy=ddp --trainer.devices=2``. At the end
 of training :class:`CrossRankCheck` gathers, on every rank, the model parameters, the DWAA state
 and the LightningModule's ``loss_weights`` of both ranks and fails the run unless they are
@@ -36,14 +37,16 @@ from callbacks.dwaa import DWAA  # noqa: E402
 from ma2t_pl.cli import main  # noqa: E402
 from tests import tiny_fit  # noqa: E402
 
-MODES = ("ma2t", "pinf", "vanilla")
+MODES = ("ma2t", "pinf", "vanilla", "warm_start")
+CONFIG = {"warm_start": "ma2t"}  # the modes that are a stock config with other options
+EXTRA = {"warm_start": ["--model.adversary.schedule=warm_start"]}
 
 
 def overrides(mode: str, workdir: Path, interval: int) -> str:
     """Second config: no logger or validation, a tiny model, DWAA (ma2t) and the rank check."""
     dwaa = (
         f"    - class_path: callbacks.DWAA\n      init_args: {{interval: {interval}}}\n"
-        if mode == "ma2t"
+        if mode in ("ma2t", "warm_start")
         else ""
     )
     return tiny_fit.overrides(
@@ -75,8 +78,10 @@ class CrossRankCheck(pl.Callback):
         if not dist.is_initialized() or dist.get_world_size() != 2:
             raise RuntimeError("ddp_check: expected a 2-process process group")
         dwaa = [c for c in trainer.callbacks if isinstance(c, DWAA)]
+        store = pl_module.warm_start
         mine = {
             "params": _flat_params(pl_module),
+            "warm_start": None if store is None else store.state_dict()["entries"],
             "dwaa": dwaa[0].state_dict() if dwaa else None,
             "loss_weights": dict(pl_module.loss_weights),
             "global_step": trainer.global_step,
@@ -93,6 +98,8 @@ class CrossRankCheck(pl.Callback):
             "params_moved": bool(not torch.equal(self.start, mine["params"])),
             "dwaa_equal": a["dwaa"] == b["dwaa"],
             "loss_weights_equal": a["loss_weights"] == b["loss_weights"],
+            "warm_start_equal": _same_entries(a["warm_start"], b["warm_start"]),
+            "warm_start_samples": None if store is None else len(store),
             "dwaa_updates": mine["dwaa"]["updates"] if mine["dwaa"] else None,
             "loss_weights": mine["loss_weights"],
             "steps_equal": a["global_step"] == b["global_step"],
@@ -105,6 +112,14 @@ class CrossRankCheck(pl.Callback):
         failed = [k for k, v in report.items() if v is False]
         if failed:
             raise RuntimeError(f"ddp_check rank {trainer.global_rank}: {failed} ({report})")
+
+
+def _same_entries(a: dict | None, b: dict | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a.keys() == b.keys() and all(
+        a[s].keys() == b[s].keys() and all(torch.equal(a[s][k], b[s][k]) for k in a[s]) for s in a
+    )
 
 
 def _flat_params(pl_module: pl.LightningModule) -> torch.Tensor:
@@ -120,10 +135,11 @@ def fit(mode: str, args: argparse.Namespace) -> None:
     tmp.write_text(overrides(mode, workdir, args.interval))
     tmp.replace(config)
     adversary = [] if mode == "vanilla" else [f"--model.adversary.steps={args.pgd_steps}"]
+    adversary += EXTRA.get(mode, [])
     main(
         [
             "fit",
-            f"--config={REPO / 'configs' / f'{mode}_uniad_mini.yaml'}",
+            f"--config={REPO / 'configs' / f'{CONFIG.get(mode, mode)}_uniad_mini.yaml'}",
             f"--config={config}",
             *adversary,
             f"--data.dataroot={args.dataroot}",
