@@ -26,6 +26,17 @@ final forward and the parameter update were free; a ratio near it has no waste t
 
 Without ``--dataroot`` a 2-scene synthetic dataroot at the default image size is generated in a
 temporary folder; the batch is the first train batch of ``NuScenesDataModule`` (batch 4).
+
+Schedules (``--schedules``, default all but ``pgd``, which is the ``ma2t`` row): MA2T's points and
+budgets with another inner loop (:mod:`ma2t_pl.adversary.config`), each timed in the same rounds
+and printed as its paired ratio to the clean step. ``fgsm_rs``: one step from a random start.
+``warm_start``: ``--warm-steps`` K (default 1) steps from the noise the previous step of the same
+batch stored, so the timed step is a warm one. ``free``: one replay (forward, backward, noise
+step, AdamW) per step, and ``free xm``: the m replays (``--replays``, default 4) one batch gets,
+timed as one, whose ratio to the clean step is the epoch-level cost (an epoch of free training
+is m replays of every batch, a clean epoch one step per batch). At equal robustness Shafahi et
+al. train free for E / m epochs against E epochs of PGD-K, so compare ``free xm`` with the
+``ma2t`` row's ratio (both cover a batch E times in all); at equal epochs, with m times it.
 """
 
 from __future__ import annotations
@@ -47,7 +58,10 @@ from datamodules.datamodule import NuScenesDataModule
 from datamodules.generate import generate_dataroot
 from datamodules.spec import DEFAULT_IMAGE_SIZE
 from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
+from ma2t_pl.adversary.config import SCHEDULES
+from ma2t_pl.adversary.free import FreeNoise
 from ma2t_pl.adversary.objectives import weighted_total
+from ma2t_pl.adversary.warm_start import WarmStartStore
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.config_files import load_config
 from ma2t_pl.injection import EndToEndModel, NoiseInjector
@@ -79,13 +93,20 @@ def train_step(
     adversary: AdversaryConfig | None,
     clean_weight: float,
     bf16: bool,
+    store: WarmStartStore | None = None,
+    free: FreeNoise | None = None,
 ) -> None:
-    """``DrivingModule.training_step``'s losses (:func:`step_losses`), backward, AdamW step."""
+    """``DrivingModule.training_step``'s losses (:func:`step_losses`), backward (and the free
+    schedule's noise step, as ``on_after_backward``), AdamW step."""
     weights = dict.fromkeys(model.module_names, 1.0)
     optimizer.zero_grad(set_to_none=True)
     with autocast(batch["img"].device, bf16):
-        total = step_losses(model, batch, weights, adversary, clean_weight).total
+        total = step_losses(
+            model, batch, weights, adversary, clean_weight, store=store, free=free
+        ).total
     total.backward()
+    if free is not None:
+        free.ascend()
     optimizer.step()
 
 
@@ -186,6 +207,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument(
+        "--schedules", nargs="*", choices=[s for s in SCHEDULES if s != "pgd"],
+        default=[s for s in SCHEDULES if s != "pgd"],
+        help="MA2T with these inner-loop schedules besides its PGD row (none: no schedule rows)",
+    )  # fmt: skip
+    parser.add_argument("--replays", type=int, default=4, help="m of the free schedule")
+    parser.add_argument("--warm-steps", type=int, default=1, help="K of the warm_start schedule")
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
         "--model-arg", action="append", default=[], metavar="KEY=VALUE",
@@ -199,6 +227,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(str(err))
     if args.repeats < 1 or args.warmup < 0:
         parser.error("--repeats must be >= 1 and --warmup >= 0")
+    if args.replays < 1 or args.warm_steps < 1:
+        parser.error("--replays and --warm-steps must be >= 1")
     methods = ["clean", *[m for m in args.methods if m != "clean"]]
     bf16 = args.precision == "bf16-mixed"
     device = torch.device(args.device)
@@ -249,6 +279,35 @@ def main(argv: list[str] | None = None) -> None:
             inner_steps[method] = adversary.steps
             steps[f"{method} inner"] = lambda m=own, o=one: inner_step(m, batch, o, bf16)
 
+    schedule_rows = []
+    ma2t, _ = method_settings("ma2t", args.model)
+    for schedule in args.schedules:
+        adversary = replace(ma2t, schedule=schedule, replays=args.replays)
+        if schedule == "warm_start":
+            adversary = replace(adversary, steps=args.warm_steps)
+        model.load_state_dict(initial)
+        own = copy.deepcopy(model)
+        optimizer = torch.optim.AdamW(own.parameters(), lr=5e-4)
+        store = WarmStartStore.for_config(adversary) if schedule == "warm_start" else None
+        free = FreeNoise(adversary, own) if schedule == "free" else None
+
+        def step(m=own, a=adversary, o=optimizer, s=store, f=free) -> None:
+            train_step(m, o, batch, a, 0.0, bf16, store=s, free=f)
+
+        name = f"ma2t {schedule}"
+        steps[name] = step
+        labels[name] = f" (K={adversary.inner_steps})" if schedule != "free" else " (1 replay)"
+        schedule_rows.append(name)
+        if schedule == "free":
+
+            def epoch_share(step=step, m=args.replays) -> None:
+                for _ in range(m):
+                    step()
+
+            steps[f"{name} x{args.replays}"] = epoch_share
+            labels[f"{name} x{args.replays}"] = " (a batch's m)"
+            schedule_rows.append(f"{name} x{args.replays}")
+
     rounds = interleaved_times(steps, args.warmup, args.repeats)
     results = {name: statistics.median(values) for name, values in rounds.items()}
     for method in methods:
@@ -263,6 +322,14 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"{method:>6}{labels[method]:<16} {results[method]:8.3f} s  x{ratio:5.2f}{spread}"
             f"{strength}",
+            flush=True,
+        )
+    for name in schedule_rows:
+        ratio, q1, q3 = paired_ratio(rounds[name], rounds["clean"])
+        note = "   epoch-level: a free epoch / a clean epoch" if " x" in name else ""
+        print(
+            f"{name:>16}{labels[name]:<17} {results[name]:8.3f} s  x{ratio:5.2f}"
+            f" [x{q1:.2f}-x{q3:.2f}]{note}",
             flush=True,
         )
 

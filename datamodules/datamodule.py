@@ -135,6 +135,8 @@ class NuScenesDataModule(LightningDataModule):
         self.val_set: NuScenesSamples | None = None
         self._train_loader: ResumableLoader | None = None
         self._train_position: dict[str, int] | None = None  # restored, for the next train loader
+        # times the train loader yields each batch: set by the free schedule's LightningModule
+        self.batch_replays = 1
 
     def _synthetic_root(self) -> Path:
         name = f"synthetic-{SYNTHETIC_FORMAT}-{self.seed}-{self.synthetic_scenes}"
@@ -302,6 +304,7 @@ class NuScenesDataModule(LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         loader = self._loader(self.train_set, train=True)
         assert isinstance(loader, ResumableLoader)
+        loader.replays = self.batch_replays
         if self._train_position is not None:
             loader.load_state_dict(self._train_position)
             self._train_position = None

@@ -38,6 +38,10 @@ class ResumableLoader(DataLoader):
     ``configure_optimizers`` asked for ``trainer.estimated_stepping_batches``, as ours does; so
     :class:`NuScenesDataModule` also saves it in its own ``state_dict`` and applies it to the
     train loader it builds after a restore.
+
+    ``replays`` > 1 yields every batch that many times in a row (free adversarial training,
+    :mod:`ma2t_pl.adversary.free`), loaded once; the length and the place in the epoch then
+    count replays, so a state saved between two replays of a batch resumes at the next one.
     """
 
     sampler: ResumableSampler
@@ -47,22 +51,42 @@ class ResumableLoader(DataLoader):
         if not isinstance(self.sampler, ResumableSampler):
             raise TypeError(f"ResumableLoader needs a ResumableSampler, got {type(self.sampler)}")
         self.batches_done = 0
+        self.replays = 1
+        self._replay_offset = 0  # replays of the first batch already trained (a resume)
+
+    def __len__(self) -> int:
+        return super().__len__() * self.replays
 
     def __iter__(self) -> Iterator[Any]:
         assert self.batch_size is not None
-        self.batches_done = self.sampler.skip // self.batch_size
+        offset, self._replay_offset = self._replay_offset, 0
+        self.batches_done = self.sampler.skip // self.batch_size * self.replays + offset
         for batch in super().__iter__():
-            self.batches_done += 1
-            yield batch
+            for _ in range(offset, self.replays):
+                self.batches_done += 1
+                yield batch
+            offset = 0
 
     def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.sampler.epoch, "batches_done": self.batches_done}
+        return {
+            "epoch": self.sampler.epoch,
+            "batches_done": self.batches_done,
+            "replays": self.replays,
+        }
 
     def load_state_dict(self, state: dict[str, int]) -> None:
         assert self.batch_size is not None
+        saved = int(state.get("replays", 1))
+        if saved != self.replays:
+            raise ValueError(
+                f"the checkpoint's train loader replayed each batch {saved} time(s), this run "
+                f"{self.replays} (AdversaryConfig.replays of schedule 'free'): resume with the "
+                "same setting"
+            )
         epoch, done = int(state["epoch"]), int(state["batches_done"])
         if done >= len(self):
             epoch, done = epoch + 1, 0
         self.sampler.set_epoch(epoch)
-        self.sampler.skip = done * self.batch_size
+        self.sampler.skip = done // self.replays * self.batch_size
+        self._replay_offset = done % self.replays
         self.batches_done = done

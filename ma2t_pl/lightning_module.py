@@ -25,6 +25,7 @@ from torch import Tensor
 
 from ma2t_pl import checkpoint_io
 from ma2t_pl.adversary import AdversaryConfig
+from ma2t_pl.adversary.free import FreeNoise
 from ma2t_pl.adversary.objectives import weighted_total
 from ma2t_pl.adversary.warm_start import WarmStartStore
 from ma2t_pl.checkpoints import (
@@ -42,6 +43,8 @@ from ma2t_pl.training_step import step_losses
 
 WARM_START_KEY = "ma2t_warm_start"
 """Checkpoint key of the warm-start schedule's per-sample noise."""
+FREE_KEY = "ma2t_free_noise"
+"""Checkpoint key of the free schedule's carried noise, one entry per rank."""
 
 
 class DrivingModule(LightningModule):
@@ -90,6 +93,9 @@ class DrivingModule(LightningModule):
         self.warm_start: WarmStartStore | None = None
         if adversary is not None and adversary.schedule == "warm_start":
             self.warm_start = WarmStartStore.for_config(adversary)
+        self.free: FreeNoise | None = None
+        if adversary is not None and adversary.schedule == "free":
+            self.free = FreeNoise(adversary, model)
         self._requeue_signal = DeferredSignal()
         if init_checkpoint is not None:
             load_model_weights(self.model, Path(init_checkpoint))
@@ -105,7 +111,7 @@ class DrivingModule(LightningModule):
         seed = self._attack_seed() if self.adversary is not None else None
         step = step_losses(
             self.model, batch, self.loss_weights, self.adversary, self.clean_loss_weight, seed,
-            store=self.warm_start, exchange=self._exchange(),
+            store=self.warm_start, exchange=self._exchange(), free=self.free,
         )  # fmt: skip
         total, losses, clean_losses = step.total, step.losses, step.clean_losses
 
@@ -137,6 +143,11 @@ class DrivingModule(LightningModule):
         base = int(os.environ.get("PL_GLOBAL_SEED", 0))
         rank = self.global_rank if self._trainer is not None else 0
         return mix_seed(base, self.global_step, rank, outer_factor=1_009, bits=63)
+
+    def on_after_backward(self) -> None:
+        # free training: the backward that made the parameter gradients also made the noise's
+        if self.free is not None:
+            self.free.ascend()
 
     def _exchange(self) -> Any:
         """Gathers an object from every rank in rank order under DDP (None: one process)."""
@@ -213,12 +224,31 @@ class DrivingModule(LightningModule):
     def setup(self, stage: str) -> None:
         # before Lightning reads or writes any checkpoint: atomic writes, one-line read errors
         checkpoint_io.install(self.trainer)
+        if self.free is not None and stage == "fit":
+            self._replay_batches(self.adversary.replays)
+
+    def _replay_batches(self, replays: int) -> None:
+        """Free training: the train loader yields each batch ``replays`` times (asked of the
+        datamodule before Lightning builds the loader; see ma2t_pl.adversary.free)."""
+        datamodule = self.trainer.datamodule
+        if datamodule is None or not hasattr(datamodule, "batch_replays"):
+            raise ValueError(
+                "AdversaryConfig.schedule='free' replays every batch in the train loader: it "
+                "needs a datamodule with a batch_replays attribute (NuScenesDataModule has "
+                f"one), got {type(datamodule).__name__}"
+            )
+        datamodule.batch_replays = replays
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint[MODEL_CLASS_KEY] = class_path(self.model)
         checkpoint[MODEL_INIT_KEY] = recorded_init_args(self.model)
         if self.warm_start is not None:
             checkpoint[WARM_START_KEY] = self.warm_start.state_dict()
+        if self.free is not None:
+            # rank 0 writes the file: it holds every rank's carried noise, in rank order
+            exchange = self._exchange()
+            mine = self.free.state_dict()
+            checkpoint[FREE_KEY] = [mine] if exchange is None else exchange(mine)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get(MODEL_CLASS_KEY)
@@ -229,6 +259,11 @@ class DrivingModule(LightningModule):
             )
         if self.warm_start is not None and WARM_START_KEY in checkpoint:
             self.warm_start.load_state_dict(checkpoint[WARM_START_KEY])
+        if self.free is not None and FREE_KEY in checkpoint:
+            ranks = checkpoint[FREE_KEY]
+            rank = self.global_rank if self._trainer is not None else 0
+            if rank < len(ranks):  # a rank the saving run did not have restarts from zero
+                self.free.load_state_dict(ranks[rank], self.device)
         # Lightning reads the loop state after this hook: an end-of-epoch checkpoint resumes
         # at the next epoch's start (ma2t_pl.resume).
         normalise(checkpoint)

@@ -1,5 +1,5 @@
-"""MA2T, a baseline (Pinf), vanilla training and MA2T with the warm-start schedule keep both
-ranks identical under 2-process DDP (the warm-start noise store included).
+"""MA2T, a baseline (Pinf), vanilla training and MA2T with the warm-start and free schedules
+keep both ranks identical under 2-process DDP (the warm-start noise store included).
 
 Lightning's ``ddp`` relaunches ``sys.argv``, so the fits run in ``tests/harness/ddp_check.py``, started
 here as a subprocess; each rank of each mode reports what it gathered from both ranks.
@@ -32,12 +32,12 @@ def reports(small_dataroot: Path, tmp_path_factory: pytest.TempPathFactory) -> d
     assert done.returncode == 0, done.stderr[-4000:]
     return {
         (mode, rank): json.loads((workdir / f"{mode}_rank{rank}.json").read_text())
-        for mode in ("ma2t", "pinf", "vanilla", "warm_start")
+        for mode in ("ma2t", "pinf", "vanilla", "warm_start", "free")
         for rank in (0, 1)
     }
 
 
-@pytest.mark.parametrize("mode", ["ma2t", "pinf", "vanilla", "warm_start"])
+@pytest.mark.parametrize("mode", ["ma2t", "pinf", "vanilla", "warm_start", "free"])
 @pytest.mark.parametrize("rank", [0, 1])
 def test_both_ranks_end_with_the_same_parameters(reports: dict, mode: str, rank: int):
     report = reports[mode, rank]

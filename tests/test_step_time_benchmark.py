@@ -20,6 +20,11 @@ def test_prints_clean_and_ma2t_with_the_floor(capsys: pytest.CaptureFixture[str]
     line = re.search(r"ma2t \(K=5, 5 pts\)\s+(\d+\.\d+) s\s+x\s*(\d+\.\d+).*floor x(\d+\.\d+)", out)
     assert line, out
     assert float(line.group(3)) > 1.0
+    # the schedules, paired with the same clean steps; free also per batch (its m replays)
+    for row in ("ma2t fgsm_rs \\(K=1\\)", "ma2t free \\(1 replay\\)", "ma2t free x4",
+                "ma2t warm_start \\(K=1\\)"):  # fmt: skip
+        assert re.search(rf"{row}.*\d+\.\d+ s\s+x\s*\d+\.\d+ \[x", out), (row, out)
+    assert "epoch-level" in out
 
 
 def test_a_malformed_model_argument_is_named():

@@ -84,12 +84,21 @@ def projected_ascent(
                 grad = grads[name]
                 if momentum > 0:
                     grad = _momentum(velocity, name, grad, momentum)
-                delta = norm.project(seen.noise[name] + norm.step(grad))
-                delta = clip_to_range(delta, seen.clean[name], ranges.get(name))
+                delta = ascent_step(
+                    norm, seen.noise[name], grad, seen.clean[name], ranges.get(name)
+                )
                 noise[name] = delta.detach().requires_grad_(True)
         if on_step is not None:
             on_step(step, noise, seen.clean)
     return noise
+
+
+def ascent_step(
+    norm: Norm, delta: Tensor, grad: Tensor, clean: Tensor, value_range: ValueRange
+) -> Tensor:
+    """One step of every schedule: the norm's step up ``grad``, the projection onto its ball,
+    then ``clean + delta`` clipped to ``value_range``."""
+    return clip_to_range(norm.project(delta + norm.step(grad)), clean, value_range)
 
 
 def clip_to_range(delta: Tensor, clean: Tensor, value_range: ValueRange) -> Tensor:
@@ -171,7 +180,7 @@ def pgd_attack(
     def score(noise: dict[str, Tensor]) -> tuple[NoiseInjector, list[Group]]:
         injector = NoiseInjector(set(points), noise=noise, init=init)
         losses = model(batch, noise=injector).losses
-        _check_reached(points, injector)
+        check_reached(points, injector)
         groups = objective_groups(model, config, losses, loss_weights, points)
         objectives.append(sum(value.detach() for value, _ in groups))
         losses_seen.append({k: v.detach() for k, v in losses.items()})
@@ -231,7 +240,7 @@ def _given_start(
     return init
 
 
-def _check_reached(points: list[str], injector: NoiseInjector) -> None:
+def check_reached(points: list[str], injector: NoiseInjector) -> None:
     missing = [name for name in points if name not in injector.noise]
     if missing:
         raise RuntimeError(

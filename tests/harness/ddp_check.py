@@ -2,7 +2,7 @@
 
 For each mode (``ma2t``: module-wise noise + DWAA, ``pinf``: an image-only baseline,
 ``vanilla``: clean, ``warm_start``: MA2T with the warm-start schedule, whose per-sample noise
-store must also be the same on both ranks) it runs ``ma2t fit`` on the mode's UniAD-mini config, shrunk to a tiny model
+store must also be the same on both ranks, ``free``: MA2T with free training, 2 replays) it runs ``ma2t fit`` on the mode's UniAD-mini config, shrunk to a tiny model
 and ``--steps`` optimizer steps (one per epoch: 4 train samples, batch 2 per rank), with ``--trainer.strategy=ddp --trainer.devices=2``. At the end
 of training :class:`CrossRankCheck` gathers, on every rank, the model parameters, the DWAA state
 and the LightningModule's ``loss_weights`` of both ranks and fails the run unless they are
@@ -37,16 +37,19 @@ from callbacks.dwaa import DWAA  # noqa: E402
 from ma2t_pl.cli import main  # noqa: E402
 from tests import tiny_fit  # noqa: E402
 
-MODES = ("ma2t", "pinf", "vanilla", "warm_start")
-CONFIG = {"warm_start": "ma2t"}  # the modes that are a stock config with other options
-EXTRA = {"warm_start": ["--model.adversary.schedule=warm_start"]}
+MODES = ("ma2t", "pinf", "vanilla", "warm_start", "free")
+CONFIG = {"warm_start": "ma2t", "free": "ma2t"}  # the modes that are a stock config with options
+EXTRA = {
+    "warm_start": ["--model.adversary.schedule=warm_start"],
+    "free": ["--model.adversary.schedule=free", "--model.adversary.replays=2"],
+}
 
 
 def overrides(mode: str, workdir: Path, interval: int) -> str:
     """Second config: no logger or validation, a tiny model, DWAA (ma2t) and the rank check."""
     dwaa = (
         f"    - class_path: callbacks.DWAA\n      init_args: {{interval: {interval}}}\n"
-        if mode in ("ma2t", "warm_start")
+        if mode in ("ma2t", "warm_start", "free")
         else ""
     )
     return tiny_fit.overrides(
