@@ -85,6 +85,9 @@ class NuScenesDataModule(LightningDataModule):
         val_stride: keep every ``val_stride``-th sample of each val scene (1: all), so a short
             evaluation still covers every val scene and its scenarios instead of the first
             batches' one scene.
+
+    ``batch_replays`` (an attribute, 1 by default) makes the train loader yield every batch that
+    many times; the free-training schedule's LightningModule sets it (ma2t_pl.adversary.free).
     """
 
     def __init__(

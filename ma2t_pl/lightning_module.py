@@ -7,6 +7,11 @@ on the adversarial forward, optionally mixed with the clean loss. With no advers
 vanilla training. The per-module weights ``W_j`` live in
 ``loss_weights`` and are adapted by the DWAA callback (``callbacks.dwaa``); they are a plain
 attribute, never a buffer, because DDP broadcasts buffers from rank 0 at every forward.
+
+Schedules (``AdversaryConfig.schedule``, docs/schedules.md): ``warm_start`` keeps its
+per-sample noise store here (same on every rank, in the checkpoint); ``free`` asks the
+datamodule to replay every batch (``setup``), steps its carried noise in ``on_after_backward``
+and checkpoints every rank's carried noise.
 """
 
 from __future__ import annotations
