@@ -28,7 +28,7 @@ CACHE_FORMAT = 1
 # Bump whenever the preprocessing makes something else of the same dataroot: the targets, the
 # image resizing, the arrays of a scene. The key hashes the source of nuscenes_reader.py,
 # scene_files.py, samples.py (preprocess_scene), targets.py and map_raster.py itself, but not
-# spec.py, rig.py or the libraries they call, so a change there must bump this number.
+# spec.py, rotations.py or the libraries they call, so a change there must bump this number.
 PREPROCESS_VERSION = 1
 MANIFEST = "manifest.json"
 

@@ -19,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 from datamodules.errors import DatasetFormatError
-from datamodules.rig import quaternion_to_matrix
+from datamodules.rotations import quaternion_to_matrix
 from datamodules.scene_files import (  # noqa: F401 (the writer imports the version from here)
     SYNTHETIC_EXPANSION_VERSION,
     can_bus_file,

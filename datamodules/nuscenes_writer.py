@@ -23,7 +23,8 @@ from datamodules.nuscenes_reader import (
     can_bus_file,
     synthetic_file,
 )
-from datamodules.rig import SensorCalibration, camera_rig, lidar_calibration, yaw_quaternion
+from datamodules.rig import SensorCalibration, camera_rig, lidar_calibration
+from datamodules.rotations import yaw_quaternion
 from datamodules.scene_types import SampleScenario, SceneLog, StopLineGeometry
 from datamodules.spec import CAMERA_NAMES, CATEGORY_TO_DETECTION, DEFAULT_IMAGE_SIZE, LIDAR_NAME
 

@@ -17,7 +17,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 from scipy.ndimage import minimum_filter
 
-from datamodules.rig import SensorCalibration, camera_rig, yaw_matrix
+from datamodules.rig import SensorCalibration, camera_rig
+from datamodules.rotations import yaw_matrix
 from datamodules.scene_types import AgentState, Frame, MapGeometry, Prop, SceneLog
 
 TEXTURE_RESOLUTION = 0.15  # metres per texel

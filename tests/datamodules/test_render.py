@@ -10,7 +10,7 @@ import pytest
 
 from datamodules.nuscenes_writer import write_dataroot
 from datamodules.render import Renderer, ground_texture
-from datamodules.rig import quaternion_to_matrix
+from datamodules.rotations import quaternion_to_matrix
 from datamodules.scene_types import AgentState, Frame, MapGeometry, SceneLog
 
 SIZE = (128, 72)

@@ -11,7 +11,7 @@ import pytest
 
 from datamodules.agents import Simulation
 from datamodules.render import DEFAULT_LIGHTING, GroundTexture, Renderer
-from datamodules.rig import yaw_matrix
+from datamodules.rotations import yaw_matrix
 from datamodules.scenarios import CAMERA_TAGS, CATALOGUE
 from datamodules.scene_files import synthetic_file
 from datamodules.scene_types import AgentState, Frame, Prop
