@@ -55,8 +55,8 @@ from typing import Any
 import torch
 
 from datamodules.datamodule import NuScenesDataModule
-from datamodules.generate import generate_dataroot
 from datamodules.spec import DEFAULT_IMAGE_SIZE
+from datamodules.synthetic.generate import generate_dataroot
 from ma2t_pl.adversary import AdversaryConfig, attack_mode, pgd_attack
 from ma2t_pl.adversary.config import SCHEDULES
 from ma2t_pl.adversary.free import FreeNoise

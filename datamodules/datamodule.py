@@ -157,7 +157,7 @@ class NuScenesDataModule(LightningDataModule):
                 "synthetic scenes in the cache, or make synthetic ones there with "
                 f"`ma2t data generate --out {self.dataroot}` (or data.generate_if_missing: true)"
             )
-        from datamodules.generate import generate_dataroot
+        from datamodules.synthetic.generate import generate_dataroot
 
         tmp = self.dataroot.with_name(f".{self.dataroot.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)

@@ -95,7 +95,7 @@ def data_main(args: list[str]) -> None:
     ns = parser.parse_args(args)
 
     if ns.action == "generate":
-        from datamodules.generate import generate_dataroot
+        from datamodules.synthetic.generate import generate_dataroot
 
         if ns.scenes <= 0:
             parser.error(f"--scenes must be positive, got {ns.scenes}")
@@ -114,7 +114,7 @@ def data_main(args: list[str]) -> None:
         out = render_preview(ns.dataroot, ns.index, ns.out, version=ns.version)
         print(f"wrote {out}")
     elif ns.action == "scenarios":
-        from datamodules.scenario_stats import scenario_stats, stats_table
+        from datamodules.synthetic.scenario_stats import scenario_stats, stats_table
 
         stats = scenario_stats(ns.dataroot)
         print(stats_table(stats))

@@ -44,15 +44,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ego_predictability import LeadView, idm_distances  # noqa: E402
 from planning_headroom import add_data_arguments, load_splits  # noqa: E402
 
-from datamodules.agents import (  # noqa: E402
+from datamodules.spec import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS  # noqa: E402
+from datamodules.synthetic.agents import (  # noqa: E402
     CORRIDOR_BASE,
     CORRIDOR_MARGIN,
     CORRIDOR_OVERLAP,
     CORRIDOR_PER_SPEED,
 )
-from datamodules.rig import LIDAR_TRANSLATION  # noqa: E402
-from datamodules.spec import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS  # noqa: E402
-from datamodules.world import EGO_REAR_AXLE  # noqa: E402
+from datamodules.synthetic.rig import LIDAR_TRANSLATION  # noqa: E402
+from datamodules.synthetic.world import EGO_REAR_AXLE  # noqa: E402
 from ma2t_pl.baselines import (  # noqa: E402
     PLAN_KEYS,
     fit_blind_planner,

@@ -42,15 +42,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from datamodules.agents import (
+from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE, SYNTHETIC_SCENES
+from datamodules.synthetic.agents import (
     IDM_MAX_ACCEL,
     IDM_MIN_GAP,
     Simulation,
     idm_acceleration,
     idm_desired_gap,
 )
-from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE, SYNTHETIC_SCENES
-from datamodules.world import EGO_REAR_AXLE, SIM_HZ, build_scene, ego_frame_origin
+from datamodules.synthetic.world import EGO_REAR_AXLE, SIM_HZ, build_scene, ego_frame_origin
 
 PLAN_STEPS = 6  # 3 s at 2 Hz, as ``ego_fut_traj``
 REPORTED = {"1s": 2, "2s": 4, "3s": 6}

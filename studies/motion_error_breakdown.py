@@ -21,8 +21,8 @@ oracle is exact, and the moving ones. A last table splits the centre error along
 agent's distance and sets it beside what one pixel of the image is worth in depth there: a point
 on the ground at distance ``Z`` sits ``f h / Z`` pixels below the horizon of a camera at height
 ``h`` with focal length ``f``, so one pixel row spans ``Z^2 / (f h)`` metres of depth (the front
-camera of ``datamodules.rig`` at the default image size); a detector much below that at some
-distance reads depth from sub-pixel cues.
+camera of ``datamodules.synthetic.rig`` at the default image size); a detector much below that at
+some distance reads depth from sub-pixel cues.
 
     python studies/motion_error_breakdown.py --model uniad_mini --checkpoint PATH [--batches N]
         [--history 2]   # a model trained with history: 2 (and data.history: 2)
@@ -39,9 +39,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from datamodules.datamodule import NuScenesDataModule
-from datamodules.rig import camera_rig
 from datamodules.samples import collate_samples
 from datamodules.spec import DEFAULT_IMAGE_SIZE, KEYFRAME_HZ
+from datamodules.synthetic.rig import camera_rig
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors
 from ma2t_pl.models.registry import MODELS

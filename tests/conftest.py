@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from datamodules.generate import generate_dataroot
+from datamodules.synthetic.generate import generate_dataroot
 
 SMALL_IMAGE_SIZE = (64, 36)
 

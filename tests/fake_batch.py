@@ -1,9 +1,10 @@
 """A random but geometrically consistent batch in the layout of ``datamodules/spec.py``.
 
-The cameras and lidar are those of ``datamodules.rig`` (the nuScenes-like rig the renderer uses),
-so ``lidar2img`` projects the lidar frame into the images as the real reader's batches do. Contents are random but self-consistent
-(agent futures follow their velocities, the command follows the ego future), enough for shape,
-gradient and overfitting tests; the datamodule's batches replace it in integration tests.
+The cameras and lidar are those of ``datamodules.synthetic.rig`` (the nuScenes-like rig the renderer
+uses), so ``lidar2img`` projects the lidar frame into the images as the real reader's batches do.
+Contents are random but self-consistent (agent futures follow their velocities, the command follows
+the ego future), enough for shape, gradient and overfitting tests; the datamodule's batches replace
+it in integration tests.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from datamodules.rig import camera_rig, lidar_calibration
 from datamodules.spec import (
     AGENT_FUTURE_STEPS,
     CAMERA_NAMES,
@@ -32,11 +32,13 @@ from datamodules.spec import (
     PLAN_STEPS,
     BEVGrid,
 )
+from datamodules.synthetic.rig import camera_rig, lidar_calibration
 from ma2t_pl.models.bev import bev_cell_centres
 
 
 def nuscenes_like_rig(image_size: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
-    """``(intrinsics [N, 3, 3], cam2lidar [N, 4, 4], lidar2img [N, 4, 4])`` of ``datamodules.rig``."""
+    """``(intrinsics [N, 3, 3], cam2lidar [N, 4, 4], lidar2img [N, 4, 4])`` of
+    ``datamodules.synthetic.rig``."""
 
     lidar = lidar_calibration()
     lidar2ego = _pose(lidar.translation, lidar.rotation_matrix)

@@ -41,6 +41,10 @@ RULES: tuple[tuple[str, tuple[str, ...], str], ...] = (
      "the evaluation is below the experiments and the command line"),
 )  # fmt: skip
 CLI_USERS = ("ma2t_pl/__main__.py",)
+# The reader side of datamodules/ reads any nuScenes dataroot and never imports the synthetic
+# world, but for this one edge: the DataModule generates a default dataroot when given none.
+WORLD = "datamodules/synthetic"
+WORLD_EDGES = (("datamodules/datamodule.py", "datamodules.synthetic.generate"),)
 
 
 def imported(tree: ast.AST, module: str, is_package: bool) -> Iterator[tuple[int, str]]:
@@ -65,6 +69,11 @@ def module_name(path: Path) -> str:
     return ".".join(path.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
 
 
+def within(name: str, module: str) -> bool:
+    """Whether the imported ``name`` is ``module`` or something inside it."""
+    return name == module or name.startswith(module + ".")
+
+
 def violations(path: Path, source: str) -> list[str]:
     """Every import of ``source`` (the file ``path``) that a rule forbids, as a message."""
     relative = path.relative_to(REPO).as_posix()
@@ -77,6 +86,14 @@ def violations(path: Path, source: str) -> list[str]:
             for prefix in forbidden:
                 if name == prefix.rstrip(".") or name.startswith(prefix.rstrip(".") + "."):
                     found.append(f"{relative}:{line} imports {name}: {why}")
+    if relative.startswith("datamodules/") and not relative.startswith(WORLD + "/"):
+        allowed = [module for file, module in WORLD_EDGES if file == relative]
+        for line, name in imported(tree, module_name(path), path.name == "__init__.py"):
+            if within(name, "datamodules.synthetic") and not any(within(name, m) for m in allowed):
+                found.append(
+                    f"{relative}:{line} imports {name}: the reader side never imports the "
+                    "synthetic world (docs/architecture.md names the one edge)"
+                )
     if relative not in CLI_USERS:
         for line, name in imported(tree, module_name(path), path.name == "__init__.py"):
             if name == "ma2t_pl.cli" or name.startswith("ma2t_pl.cli."):
@@ -103,11 +120,26 @@ def test_no_part_imports_what_it_must_not():
         ("ma2t_pl/metrics/new.py", "from lightning.pytorch import LightningModule\n", "Lightning"),
         ("datamodules/new.py", "from ma2t_pl.models.bev import BEVEncoder\n", "no model"),
         ("ma2t_pl/evaluation/new.py", "from ma2t_pl.cli import main\n", "python -m ma2t_pl"),
+        ("datamodules/targets.py", "from datamodules.synthetic import world\n", "synthetic world"),
+        (
+            "datamodules/samples.py",
+            "def f():\n    from datamodules.synthetic.generate import generate_dataroot\n",
+            "synthetic world",
+        ),
     ],
 )
 def test_a_forbidden_import_is_reported(path: str, source: str, expected: str):
     found = violations(REPO / path, source)
     assert found and expected in found[0], found
+
+
+def test_the_world_imports_the_reader_and_the_datamodule_its_generator_only():
+    world = "from datamodules.nuscenes_reader import DatasetFormatError\n"
+    assert violations(REPO / "datamodules/synthetic/new.py", world) == []
+    generator = "def f():\n    from datamodules.synthetic.generate import generate_dataroot\n"
+    assert violations(REPO / "datamodules/datamodule.py", generator) == []
+    renderer = "from datamodules.synthetic.render import Renderer\n"
+    assert violations(REPO / "datamodules/datamodule.py", renderer)
 
 
 def runtime_imports(tree: ast.AST) -> ast.AST:

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageDraw
 
-from datamodules.collisions import box_corners
+from datamodules.synthetic.collisions import box_corners
 
 if TYPE_CHECKING:
     from ma2t_pl.closed_loop.simulator import KeyframeRecord, Route

@@ -4,17 +4,17 @@ The closed loop moves points between three frames, and a sign slip between them 
 steer the wrong way, so every conversion lives here:
 
 * **lidar frame**: x right, y forward, origin at the lidar, 0.94 m ahead of the rear axle
-  (``datamodules/spec.py``, ``datamodules/rig.py``'s ``LIDAR_TRANSLATION``). Our models plan in
-  it (``ego_fut_traj``), and it is also the frame Bench2Drive's ``team_code/pid_controller.py``
-  reads: its UniAD and VAD agents pass ``sdc_traj`` / ``ego_fut_preds`` in their lidar frame
-  (``lidar2ego`` maps lidar x to ego -y and lidar y to ego x), and the controller's steering
-  angle ``pi/2 - atan2(y, x)`` is zero straight ahead along +y. So a plan from our models goes to
-  the controller unchanged.
+  (``datamodules/spec.py``, ``datamodules/synthetic/rig.py``'s ``LIDAR_TRANSLATION``). Our models
+  plan in it (``ego_fut_traj``), and it is also the frame Bench2Drive's
+  ``team_code/pid_controller.py`` reads: its UniAD and VAD agents pass ``sdc_traj`` /
+  ``ego_fut_preds`` in their lidar frame (``lidar2ego`` maps lidar x to ego -y and lidar y to ego
+  x), and the controller's steering angle ``pi/2 - atan2(y, x)`` is zero straight ahead along +y. So
+  a plan from our models goes to the controller unchanged.
 * **ego frame**: x forward, y left (nuScenes ``ego_pose``), here with the lidar's origin: the
   conversions only rotate, so the pose they take is the lidar origin's.
 * **world frame**: the simulator's x, y, yaw counter-clockwise from +x. A pose is a frame
   origin's world position and the ego's heading; for plans the lidar origin
-  (``ClosedLoop.lidar_pose``), not the rear axle (``datamodules/world.py``'s
+  (``ClosedLoop.lidar_pose``), not the rear axle (``datamodules/synthetic/world.py``'s
   ``ego_frame_origin``).
 
 Points are arrays ``[..., 2]``; a pose is ``(x, y, yaw)``.

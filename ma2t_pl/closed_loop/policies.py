@@ -56,7 +56,7 @@ class ExpertPolicy(Policy):
     name = "expert"
 
     def plan(self, obs: Observation) -> np.ndarray:
-        from datamodules.world import EGO_REAR_AXLE
+        from datamodules.synthetic.world import EGO_REAR_AXLE
         from ma2t_pl.closed_loop.simulator import LIDAR_AHEAD, fork
 
         sim = fork(obs.loop.sim)

@@ -1,15 +1,15 @@
 """The closed loop's routes: which scenes of the world, how long, and which abilities they test.
 
-A route is a scene of the synthetic world (``datamodules.world.build_scene(seed, index,
+A route is a scene of the synthetic world (``datamodules.synthetic.world.build_scene(seed, index,
 samples)``, ``samples = 2 x duration_s``) and the stretch of the ego's lane that the world's own
 expert drives in ``duration_s`` seconds from the scene's start
 (:func:`~ma2t_pl.closed_loop.simulator.build_route`). Its abilities are Bench2Drive's that it
 tests: ``traffic_signs`` when it crosses a stop line (a traffic light or a stop sign),
 ``emergency_brake`` when the world's expert had to brake on it for a red-light runner, a
-pedestrian, a crossing vehicle or a braking lead (``datamodules.scenarios.ABILITY_OF_TAG``).
-``overtaking``, ``merging`` and ``give_way`` when the expert pulled out round an obstacle, out
-of a parking place or waited for oncoming traffic at a left turn (``static_obstacle``,
-``merge_gap``, ``oncoming_traffic``).
+pedestrian, a crossing vehicle or a braking lead
+(``datamodules.synthetic.scenarios.ABILITY_OF_TAG``). ``overtaking``, ``merging`` and ``give_way``
+when the expert pulled out round an obstacle, out of a parking place or waited for oncoming traffic
+at a left turn (``static_obstacle``, ``merge_gap``, ``oncoming_traffic``).
 
 ``DEFAULT_ROUTES`` are on world seed 1000, which no training split uses (the training data is
 seed 0), picked by ``python scripts/closed_loop_routes.py`` (its docstring: the rule); a test

@@ -1,8 +1,8 @@
 """Red lights run and stop signs not served, as Bench2Drive's criteria count them.
 
 Two criteria of ``scenario_runner/srunner/scenariomanager/scenarioatomics/atomic_criteria.py``,
-on the synthetic world's stop lines (:class:`datamodules.traffic_control.StopControl`: one line
-per junction approach, across its incoming lanes, with the direction ``inward`` of the traffic
+on the synthetic world's stop lines (:class:`datamodules.synthetic.traffic_control.StopControl`: one
+line per junction approach, across its incoming lanes, with the direction ``inward`` of the traffic
 it stops):
 
 * ``RunningRedLightTest.update``: an infraction when the car's *tail* segment, from
@@ -27,7 +27,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from datamodules.traffic_control import RED, STOP_SIGN, STOP_ZONE, TRAFFIC_LIGHT, StopControl
+from datamodules.synthetic.traffic_control import (
+    RED,
+    STOP_SIGN,
+    STOP_ZONE,
+    TRAFFIC_LIGHT,
+    StopControl,
+)
 from ma2t_pl.closed_loop.scoring import Infraction, InfractionKind
 
 DISTANCE_LIGHT = 15.0  # m, RunningRedLightTest.DISTANCE_LIGHT

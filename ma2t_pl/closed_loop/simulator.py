@@ -1,23 +1,25 @@
-"""The closed loop on the synthetic world: a policy drives the ego, the world reacts, Bench2Drive scores.
+"""The closed loop on the synthetic world: a policy drives the ego, the world reacts, Bench2Drive
+scores it.
 
 A route (:class:`~ma2t_pl.closed_loop.routes.RouteSpec`) is a scene of the world
-(``datamodules.world.build_scene(seed, index, samples)``) and the stretch of the ego's lane that
-the world's own expert drives in the route's duration. :class:`ClosedLoop` runs it:
+(``datamodules.synthetic.world.build_scene(seed, index, samples)``) and the stretch of the ego's
+lane that the world's own expert drives in the route's duration. :class:`ClosedLoop` runs it:
 
 * every ``CONTROL_DT`` = 0.05 s (Bench2Drive's 20 Hz, which the controller's gains assume) the
   last plan, fixed in the world since it was made, is seen from the car's current lidar frame
   (``frames.replan_frame``), Bench2Drive's PID controller turns it and the route's next node into
   steer, throttle and brake, the world steps every other road user by its own rules (IDM, stop
   rules, yielding, the scenario scripts; ``agents.Simulation`` with the ego set from outside,
-  :meth:`~datamodules.agents.Simulation.set_ego`), and the kinematic bicycle moves the ego;
+  :meth:`~datamodules.synthetic.agents.Simulation.set_ego`), and the kinematic bicycle moves the
+  ego;
 * every ``PLAN_EVERY`` steps (the keyframe rate, 2 Hz) the policy gets an observation: a batch in
   the project's layout (``datamodules/spec.py``): the six cameras rendered by the data's renderer
   from the ego's simulated pose (and passed through the data's JPEG encoding), ``lidar2img`` and
   the other camera matrices as the reader builds them, the CAN-bus status of the simulated ego,
   the command from the route ahead by UniAD's rule and, for temporal policies, the previous
   keyframes of this very run; it returns six waypoints in the lidar frame, 0.5 s apart;
-* after every step the criteria run: collisions (box overlap, ``datamodules.collisions``, counted
-  by :class:`~ma2t_pl.closed_loop.collisions.CollisionFilter`), red lights and stop signs
+* after every step the criteria run: collisions (box overlap, ``datamodules.synthetic.collisions``,
+  counted by :class:`~ma2t_pl.closed_loop.collisions.CollisionFilter`), red lights and stop signs
   (:mod:`~ma2t_pl.closed_loop.rules`), route completion and the distance outside the route's lanes
   (:mod:`~ma2t_pl.closed_loop.progress`), and the time limit, a blocked car and a deviation
   (:mod:`~ma2t_pl.closed_loop.termination`).
@@ -36,19 +38,25 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image
 
-from datamodules import scenarios
-from datamodules.agents import PEDESTRIAN, STATIC, Simulation
-from datamodules.collisions import box_corners, overlaps
 from datamodules.nuscenes_reader import pose_matrix
-from datamodules.nuscenes_writer import JPEG_QUALITY
-from datamodules.render import Renderer, ground_texture, random_lighting
-from datamodules.rig import LIDAR_TRANSLATION, lidar_calibration
-from datamodules.roads import APPROACH, LANE_WIDTH, PATH_STEP, lane_offsets
-from datamodules.scene_types import Frame
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, KEYFRAME_HZ, PLAN_STEPS
+from datamodules.synthetic import scenarios
+from datamodules.synthetic.agents import PEDESTRIAN, STATIC, Simulation
+from datamodules.synthetic.collisions import box_corners, overlaps
+from datamodules.synthetic.nuscenes_writer import JPEG_QUALITY
+from datamodules.synthetic.render import Renderer, ground_texture, random_lighting
+from datamodules.synthetic.rig import LIDAR_TRANSLATION, lidar_calibration
+from datamodules.synthetic.roads import APPROACH, LANE_WIDTH, PATH_STEP, lane_offsets
+from datamodules.synthetic.scene_types import Frame
+from datamodules.synthetic.traffic_control import YELLOW_STOP_DECEL, line_crossing, props_at
+from datamodules.synthetic.world import (
+    ANNOTATION_RADIUS,
+    SIM_HZ,
+    SceneSetup,
+    agent_state,
+    build_scene,
+)
 from datamodules.targets import camera_targets, planning_command
-from datamodules.traffic_control import YELLOW_STOP_DECEL, line_crossing, props_at
-from datamodules.world import ANNOTATION_RADIUS, SIM_HZ, SceneSetup, agent_state, build_scene
 from ma2t_pl.closed_loop import vehicle
 from ma2t_pl.closed_loop.collisions import CollisionFilter
 from ma2t_pl.closed_loop.controller import PIDController
@@ -192,7 +200,7 @@ def route_from_setup(spec: RouteSpec, setup: SceneSetup) -> Route:
         if s is not None and s0 < s <= s0 + length:
             starts.append(s - s0)
     first_junction = min(starts) if starts else None
-    # the lane the route starts in (its path may pull out of it: datamodules.maneuvers)
+    # the lane the route starts in (its path may pull out of it: datamodules.synthetic.maneuvers)
     start = points[0]
     lane = int(
         np.argmin([np.linalg.norm(f.points - start, axis=1).min() for f in layout.forward_lanes])
@@ -359,8 +367,8 @@ class ClosedLoop:
             setup, spec = self.route.setup, self.route.spec
             geometry = setup.layout.map
             geometry.stop_lines = [c.geometry() for c in setup.controls]
-            # the data's render stream (datamodules.generate.RENDER_STREAM): the same ground
-            # texture and lighting as the scene's dataset images
+            # the data's render stream (datamodules.synthetic.generate.RENDER_STREAM): the same
+            # ground texture and lighting as the scene's dataset images
             rng = np.random.default_rng([spec.seed, spec.index, 1])
             texture = ground_texture(geometry, rng)
             self._renderer = Renderer(self.image_size, texture, random_lighting(rng))

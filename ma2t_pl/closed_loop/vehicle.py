@@ -4,8 +4,8 @@ CARLA moves Bench2Drive's ego with a full physics engine; here the ego needs onl
 controls send it, deterministically and cheaply, so a kinematic bicycle stands in for it:
 
 * **Reference point**: the rear axle, the origin of the ego and lidar frames
-  (``datamodules/world.py``: the box centre is ``EGO_REAR_AXLE`` ahead of it along the heading,
-  :meth:`VehicleState.centre`), so a pose is directly the frame the model plans in.
+  (``datamodules/synthetic/world.py``: the box centre is ``EGO_REAR_AXLE`` ahead of it along the
+  heading, :meth:`VehicleState.centre`), so a pose is directly the frame the model plans in.
 * **Steering**: front-wheel angle ``delta = -steer * max_steer_deg`` (CARLA's steer is positive
   to the right, our yaw counter-clockwise), curvature ``tan(delta) / wheelbase``, capped so that
   ``speed^2 * curvature`` stays within ``max_lateral_accel``: a kinematic model has no tyres, and
@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from datamodules.world import EGO_REAR_AXLE
+from datamodules.synthetic.world import EGO_REAR_AXLE
 
 MAX_DT = 0.1  # s: 10 Hz, the slowest step the closed loop may take
 

@@ -76,7 +76,7 @@ class Workspace:
             return None
         root = self.root / "data" / "nuscenes"
         if not root.exists():
-            from datamodules.generate import generate_dataroot
+            from datamodules.synthetic.generate import generate_dataroot
 
             tmp = root.with_name(f".nuscenes.tmp-{os.getpid()}")
             shutil.rmtree(tmp, ignore_errors=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datamodules.traffic_control import STOP_SIGN, TRAFFIC_LIGHT, SignalPlan, StopControl
+from datamodules.synthetic.traffic_control import STOP_SIGN, TRAFFIC_LIGHT, SignalPlan, StopControl
 from ma2t_pl.closed_loop.rules import RedLightTest, StopSignTest, segments_cross
 from ma2t_pl.closed_loop.scoring import InfractionKind
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, Simulation
-from datamodules.roads import PATH_EXTENSION, resample
 from datamodules.spec import ABILITIES, CAMERA_NAMES, DEFAULT_IMAGE_SIZE, PLAN_STEPS
-from datamodules.traffic_control import TRAFFIC_LIGHT, SignalPlan, line_crossing
+from datamodules.synthetic.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, Simulation
+from datamodules.synthetic.roads import PATH_EXTENSION, resample
+from datamodules.synthetic.traffic_control import TRAFFIC_LIGHT, SignalPlan, line_crossing
 from ma2t_pl.closed_loop.frames import world_to_lidar
 from ma2t_pl.closed_loop.policies import (
     ConstantVelocityPolicy,

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from datamodules.agents import ActorState
-from datamodules.world import EGO_REAR_AXLE, ego_frame_origin
+from datamodules.synthetic.agents import ActorState
+from datamodules.synthetic.world import EGO_REAR_AXLE, ego_frame_origin
 from ma2t_pl.closed_loop.vehicle import (
     VehicleParams,
     VehicleState,

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datamodules.scene_types import AgentState, Frame, MapGeometry, SceneLog
 from datamodules.spec import CAMERA_NAMES
+from datamodules.synthetic.scene_types import AgentState, Frame, MapGeometry, SceneLog
 
 FRAMES = 8
 IMAGE_SIZE = (32, 18)
@@ -67,7 +67,7 @@ def make_scene(name: str, location: str, drift: float) -> SceneLog:
 
 
 def write_scenes(root: Path) -> Path:
-    from datamodules.nuscenes_writer import write_dataroot
+    from datamodules.synthetic.nuscenes_writer import write_dataroot
 
     write_dataroot(
         root,

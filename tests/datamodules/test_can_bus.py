@@ -10,11 +10,11 @@ import pytest
 
 from datamodules import targets
 from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables
-from datamodules.nuscenes_writer import write_dataroot
 from datamodules.scene_files import can_bus_file
-from datamodules.scene_types import CanPose
 from datamodules.spec import BEVGrid
-from datamodules.world import SIM_HZ, generate_scene
+from datamodules.synthetic.nuscenes_writer import write_dataroot
+from datamodules.synthetic.scene_types import CanPose
+from datamodules.synthetic.world import SIM_HZ, generate_scene
 from tests.datamodules.constructed import EGO_X, make_scene
 from tests.untouched import untouched
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from datamodules.generate import generate_dataroot
+from datamodules.synthetic.generate import generate_dataroot
 from ma2t_pl.cli import main
 from ma2t_pl.evaluation.report import TASK_METRICS
 from tests.conftest import SMALL_IMAGE_SIZE

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from datamodules.generate import generate_dataroot
+from datamodules.synthetic.generate import generate_dataroot
 from tests.conftest import SMALL_IMAGE_SIZE
 
 SCRIPT = Path(__file__).resolve().parents[1] / "harness" / "evaluate_ddp_check.py"

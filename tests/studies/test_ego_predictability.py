@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from datamodules.agents import idm_acceleration
-from datamodules.world import build_scene
+from datamodules.synthetic.agents import idm_acceleration
+from datamodules.synthetic.world import build_scene
 from tests.studies.loading import load_study
 
 

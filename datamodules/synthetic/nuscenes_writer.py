@@ -23,10 +23,10 @@ from datamodules.nuscenes_reader import (
     can_bus_file,
     synthetic_file,
 )
-from datamodules.rig import SensorCalibration, camera_rig, lidar_calibration
 from datamodules.rotations import yaw_quaternion
-from datamodules.scene_types import SampleScenario, SceneLog, StopLineGeometry
 from datamodules.spec import CAMERA_NAMES, CATEGORY_TO_DETECTION, DEFAULT_IMAGE_SIZE, LIDAR_NAME
+from datamodules.synthetic.rig import SensorCalibration, camera_rig, lidar_calibration
+from datamodules.synthetic.scene_types import SampleScenario, SceneLog, StopLineGeometry
 
 JPEG_QUALITY = 90
 ATTRIBUTES = (

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datamodules.nuscenes_writer import write_dataroot
-from datamodules.render import Renderer, ground_texture
 from datamodules.rotations import quaternion_to_matrix
-from datamodules.scene_types import AgentState, Frame, MapGeometry, SceneLog
+from datamodules.synthetic.nuscenes_writer import write_dataroot
+from datamodules.synthetic.render import Renderer, ground_texture
+from datamodules.synthetic.scene_types import AgentState, Frame, MapGeometry, SceneLog
 
 SIZE = (128, 72)
 

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datamodules.generate import generate_dataroot
-from datamodules.nuscenes_writer import write_dataroot
-from datamodules.scene_types import AgentState, Frame, MapGeometry, SceneLog
 from datamodules.spec import CAMERA_NAMES, LIDAR_NAME
+from datamodules.synthetic.generate import generate_dataroot
+from datamodules.synthetic.nuscenes_writer import write_dataroot
+from datamodules.synthetic.scene_types import AgentState, Frame, MapGeometry, SceneLog
 
 TABLES = (
     "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",

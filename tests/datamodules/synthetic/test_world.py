@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datamodules.scene_types import SceneLog
 from datamodules.spec import COMMAND_THRESHOLD_M, PLAN_STEPS
-from datamodules.world import ANNOTATION_RADIUS, MEAN_SIZES, generate_scene
+from datamodules.synthetic.scene_types import SceneLog
+from datamodules.synthetic.world import ANNOTATION_RADIUS, MEAN_SIZES, generate_scene
 
 
 def _ego(scene: SceneLog) -> tuple[np.ndarray, np.ndarray]:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from datamodules import arclines, roads
+from datamodules.synthetic import arclines, roads
 
 
 def test_a_left_quarter_circle_ends_a_radius_ahead_and_a_radius_left():

@@ -13,13 +13,13 @@ Each scenario belongs to one of Bench2Drive's abilities (``tools/ability_benchma
 * ``lead_hard_brake`` (emergency_brake): a vehicle ahead in the ego's lane brakes hard, its
   brake lamps lit.
 
-and the manoeuvres of :mod:`datamodules.maneuver_scenarios`: ``broken_down_vehicle`` and
+and the manoeuvres of :mod:`datamodules.synthetic.maneuver_scenarios`: ``broken_down_vehicle`` and
 ``construction_zone`` (overtaking), ``parking_exit`` (merging), ``unprotected_left_turn``
 (give way).
 
 The world's own ego driver is the expert of every scenario: the same IDM and stop rules as all
-traffic (:mod:`datamodules.agents`, :mod:`datamodules.traffic_control`), which stop it for
-every obstacle in its corridor and every line that demands a stop.
+traffic (:mod:`datamodules.synthetic.agents`, :mod:`datamodules.synthetic.traffic_control`), which
+stop it for every obstacle in its corridor and every line that demands a stop.
 
 Each keyframe is labelled by what binds the ego over its next 3 s (the planning horizon):
 ``tags`` lists the causes (``red_light``, ``pedestrian``, ...) and ``ability`` the first of them
@@ -32,14 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from datamodules import maneuver_scenarios
-from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
-from datamodules.maneuver_scenarios import Manoeuvre
-from datamodules.placement import Placement
-from datamodules.roads import PATH_STEP, Layout, resample
-from datamodules.scene_types import SampleScenario
 from datamodules.spec import STOP_RULE_NAMES, STOP_RULE_RED_LIGHT, STOP_RULE_STOP_SIGN
-from datamodules.traffic_control import (
+from datamodules.synthetic import maneuver_scenarios
+from datamodules.synthetic.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
+from datamodules.synthetic.maneuver_scenarios import Manoeuvre
+from datamodules.synthetic.placement import Placement
+from datamodules.synthetic.roads import PATH_STEP, Layout, resample
+from datamodules.synthetic.scene_types import SampleScenario
+from datamodules.synthetic.traffic_control import (
     GREEN,
     STOP_SIGN,
     TRAFFIC_LIGHT,

@@ -2,8 +2,9 @@
 
 Reads the synthetic expansion files (``synthetic/<scene>.json``) of a dataroot. A keyframe is
 *camera-decided* when a cause only the cameras show binds the expert ego over its next 3 s (a
-light, a sign, a vehicle or pedestrian ahead or crossing: :data:`~datamodules.scenarios.CAMERA_TAGS`);
-the rest is free driving, which the ego status and the road's curves decide.
+light, a sign, a vehicle or pedestrian ahead or crossing:
+:data:`~datamodules.synthetic.scenarios.CAMERA_TAGS`); the rest is free driving, which the ego
+status and the road's curves decide.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from datamodules.nuscenes_reader import DatasetFormatError
-from datamodules.scenarios import CAMERA_TAGS
 from datamodules.spec import ABILITIES, STOP_RULE_NAMES
+from datamodules.synthetic.scenarios import CAMERA_TAGS
 
 
 def scenario_stats(dataroot: str | Path) -> dict[str, Any]:

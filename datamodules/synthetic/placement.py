@@ -1,7 +1,7 @@
 """The scene the scenario catalogue places its actors into, as the world generator hands it over.
 
-One record for what :func:`datamodules.scenarios.place` and
-:func:`datamodules.maneuver_scenarios.place` both work on, so the two share one signature.
+One record for what :func:`datamodules.synthetic.scenarios.place` and
+:func:`datamodules.synthetic.maneuver_scenarios.place` both work on, so the two share one signature.
 """
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from datamodules.agents import Actor
-from datamodules.roads import Layout
-from datamodules.traffic_control import StopControl
+from datamodules.synthetic.agents import Actor
+from datamodules.synthetic.roads import Layout
+from datamodules.synthetic.traffic_control import StopControl
 
 
 @dataclass(frozen=True)

@@ -14,15 +14,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datamodules import arclines
-from datamodules.scene_types import LaneGeometry, MapGeometry
+from datamodules.synthetic import arclines
+from datamodules.synthetic.scene_types import LaneGeometry, MapGeometry
 
 LANE_WIDTH = 3.5
 SHOULDER = 2.2  # drivable strip right of the outer lane, where cars park
 APPROACH = 10.0  # straight road in a junction piece before and after the crossing square
 STUB = 40.0  # length of the cross-road arms the route does not take
 # the arm straight ahead of a signalised left turn: long enough to show the oncoming traffic
-# the ego must let by (datamodules.maneuver_scenarios)
+# the ego must let by (datamodules.synthetic.maneuver_scenarios)
 ONCOMING_ARM = 90.0
 PATH_STEP = 0.5  # metres between path points
 PATH_EXTENSION = 120.0  # straight run added at both ends so agents never leave their path

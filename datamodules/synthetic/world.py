@@ -14,14 +14,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datamodules import maneuver_scenarios, scenarios
-from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, ActorState, Simulation
-from datamodules.collisions import box_corners, overlaps
-from datamodules.placement import Placement
-from datamodules.roads import PATH_EXTENSION, PATH_STEP, Layout, Path, build_layout, resample
-from datamodules.scene_types import AgentState, CanPose, Frame, SceneLog
 from datamodules.spec import EGO_LENGTH, EGO_WIDTH, KEYFRAME_HZ, PLAN_STEPS, SAMPLES_PER_SCENE
-from datamodules.traffic_control import StopControl, junction_controls, props_at
+from datamodules.synthetic import maneuver_scenarios, scenarios
+from datamodules.synthetic.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, ActorState, Simulation
+from datamodules.synthetic.collisions import box_corners, overlaps
+from datamodules.synthetic.placement import Placement
+from datamodules.synthetic.roads import (
+    PATH_EXTENSION,
+    PATH_STEP,
+    Layout,
+    Path,
+    build_layout,
+    resample,
+)
+from datamodules.synthetic.scene_types import AgentState, CanPose, Frame, SceneLog
+from datamodules.synthetic.traffic_control import StopControl, junction_controls, props_at
 
 # nuScenes mean box sizes (width, length, height), metres.
 MEAN_SIZES: dict[str, tuple[float, float, float]] = {

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datamodules.roads import PATH_EXTENSION, PATH_STEP, Path, resample
+from datamodules.synthetic.roads import PATH_EXTENSION, PATH_STEP, Path, resample
 
 SHIFT_LENGTH = 16.0  # m over which a path moves across one lane
 TIME_MARGIN = 2.5  # s between the ego clearing a stretch and the next vehicle reaching it

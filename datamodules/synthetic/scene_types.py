@@ -85,7 +85,7 @@ class CanPose:
 class LaneGeometry:
     """One lane in its direction of travel: the expansion's ``lane`` (or, inside a junction,
     ``lane_connector``) with its centreline as ``arcline_path_3`` records
-    (:mod:`datamodules.arclines`) and the lanes that continue it."""
+    (:mod:`datamodules.synthetic.arclines`) and the lanes that continue it."""
 
     arclines: list[dict]
     polygon: np.ndarray  # [K, 2] exterior ring, the lane's width either side of the centreline

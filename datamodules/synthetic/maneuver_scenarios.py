@@ -11,7 +11,7 @@
   gap or is held by its red.
 
 Each places its actors and returns a :class:`Manoeuvre`; :func:`gates` turns the manoeuvres
-into the ego's :class:`~datamodules.maneuvers.Gate` s once the scene's actors are final.
+into the ego's :class:`~datamodules.synthetic.maneuvers.Gate` s once the scene's actors are final.
 """
 
 from __future__ import annotations
@@ -21,10 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
-from datamodules.maneuvers import LANE_CONFLICT_RADIUS, SHIFT_LENGTH, Gate, gate_for, shifted_path
-from datamodules.placement import Placement
-from datamodules.roads import (
+from datamodules.synthetic.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
+from datamodules.synthetic.maneuvers import (
+    LANE_CONFLICT_RADIUS,
+    SHIFT_LENGTH,
+    Gate,
+    gate_for,
+    shifted_path,
+)
+from datamodules.synthetic.placement import Placement
+from datamodules.synthetic.roads import (
     APPROACH,
     ONCOMING_ARM,
     PATH_EXTENSION,
@@ -35,7 +41,7 @@ from datamodules.roads import (
     lane_offsets,
     resample,
 )
-from datamodules.traffic_control import StopControl, line_crossing
+from datamodules.synthetic.traffic_control import StopControl, line_crossing
 
 CATALOGUE: dict[str, str] = {
     "broken_down_vehicle": "overtaking",

@@ -1,10 +1,10 @@
 """Traffic simulation: vehicles with IDM car-following along paths, pedestrians, static objects.
 
-Every moving actor follows a :class:`~datamodules.roads.Path` by arc length. A vehicle looks along
-its own path and treats any actor whose box reaches into its corridor as an obstacle (a lead car,
-a crossing pedestrian, cross traffic in a junction), then accelerates by the Intelligent Driver
-Model towards ``min(desired speed, curve speed limit)``. Crossing conflicts between vehicles are
-settled by a fixed priority (rank) so two cars never wait for each other; everyone yields to
+Every moving actor follows a :class:`~datamodules.synthetic.roads.Path` by arc length. A vehicle
+looks along its own path and treats any actor whose box reaches into its corridor as an obstacle (a
+lead car, a crossing pedestrian, cross traffic in a junction), then accelerates by the Intelligent
+Driver Model towards ``min(desired speed, curve speed limit)``. Crossing conflicts between vehicles
+are settled by a fixed priority (rank) so two cars never wait for each other; everyone yields to
 pedestrians. The simulation is vectorised over actors and fully deterministic.
 """
 
@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datamodules.maneuvers import GATE_ACCEL, Gate, time_to_cover
-from datamodules.roads import PATH_EXTENSION, PATH_STEP, Path
-from datamodules.traffic_control import (
+from datamodules.synthetic.maneuvers import GATE_ACCEL, Gate, time_to_cover
+from datamodules.synthetic.roads import PATH_EXTENSION, PATH_STEP, Path
+from datamodules.synthetic.traffic_control import (
     GREEN,
     REACTION_TIME,
     STOP_SIGN,
@@ -108,11 +108,12 @@ class Simulation:
     """Steps a fixed set of actors; actor 0 is the ego (a vehicle).
 
     ``controls`` are the junctions' stop lines, which every vehicle obeys by
-    :class:`~datamodules.traffic_control.StopRules` (``priority``: the traffic a
+    :class:`~datamodules.synthetic.traffic_control.StopRules` (``priority``: the traffic a
     stop sign yields to, by junction); ``gates`` the ego's manoeuvres across other streams
-    (:mod:`datamodules.maneuvers`), each holding it until the gap is there. After each step ``ego_cause`` names what bound the
-    ego's acceleration (a tag such as ``"red_light"``, ``"pedestrian"``, ``"lead_braking"``;
-    ``""`` on a free road) and ``accel`` holds every actor's acceleration.
+    (:mod:`datamodules.synthetic.maneuvers`), each holding it until the gap is there. After each
+    step ``ego_cause`` names what bound the ego's acceleration (a tag such as ``"red_light"``,
+    ``"pedestrian"``, ``"lead_braking"``; ``""`` on a free road) and ``accel`` holds every actor's
+    acceleration.
 
     By default the ego drives by its IDM like everyone else. After :meth:`set_ego` its pose and
     speed come from outside (a closed loop's vehicle model) and :meth:`step` leaves them as set;

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datamodules.roads import APPROACH, LANE_WIDTH, PATH_STEP, Layout, Path
-from datamodules.scene_types import Prop, StopLineGeometry
+from datamodules.synthetic.roads import APPROACH, LANE_WIDTH, PATH_STEP, Layout, Path
+from datamodules.synthetic.scene_types import Prop, StopLineGeometry
 
 GREEN, YELLOW, RED = "green", "yellow", "red"
 TRAFFIC_LIGHT, STOP_SIGN = "TRAFFIC_LIGHT", "STOP_SIGN"

@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datamodules.agents import STATIC, VEHICLE, Actor, Simulation
-from datamodules.collisions import box_corners, overlaps
-from datamodules.maneuver_scenarios import CATALOGUE as MANOEUVRES
-from datamodules.maneuvers import (
+from datamodules.synthetic.agents import STATIC, VEHICLE, Actor, Simulation
+from datamodules.synthetic.collisions import box_corners, overlaps
+from datamodules.synthetic.maneuver_scenarios import CATALOGUE as MANOEUVRES
+from datamodules.synthetic.maneuvers import (
     SHIFT_LENGTH,
     Conflict,
     Gate,
@@ -19,8 +19,8 @@ from datamodules.maneuvers import (
     shifted_path,
     time_to_cover,
 )
-from datamodules.roads import PATH_EXTENSION, PATH_STEP, resample
-from datamodules.world import SIM_HZ, build_scene, expert_collisions
+from datamodules.synthetic.roads import PATH_EXTENSION, PATH_STEP, resample
+from datamodules.synthetic.world import SIM_HZ, build_scene, expert_collisions
 
 ROAD = 400.0  # m of straight test road
 EGO_START = PATH_EXTENSION + 20.0

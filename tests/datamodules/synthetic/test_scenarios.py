@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datamodules.agents import Simulation
-from datamodules.render import DEFAULT_LIGHTING, GroundTexture, Renderer
 from datamodules.rotations import yaw_matrix
-from datamodules.scenarios import CAMERA_TAGS, CATALOGUE
 from datamodules.scene_files import synthetic_file
-from datamodules.scene_types import AgentState, Frame, Prop
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, STOP_RULE_NAMES
-from datamodules.traffic_control import GREEN, RED, STOP_SIGN, YELLOW, SignalPlan
-from datamodules.world import SIM_HZ, build_scene, expert_collisions, generate_scene
+from datamodules.synthetic.agents import Simulation
+from datamodules.synthetic.render import DEFAULT_LIGHTING, GroundTexture, Renderer
+from datamodules.synthetic.scenarios import CAMERA_TAGS, CATALOGUE
+from datamodules.synthetic.scene_types import AgentState, Frame, Prop
+from datamodules.synthetic.traffic_control import GREEN, RED, STOP_SIGN, YELLOW, SignalPlan
+from datamodules.synthetic.world import SIM_HZ, build_scene, expert_collisions, generate_scene
 from tests.untouched import untouched
 
 STEPS = 230  # a 40-sample scene plus the 3 s its last keyframe's label looks ahead
@@ -257,7 +257,7 @@ def test_ma2t_data_scenarios_counts_every_keyframe_once(small_dataroot: Path, tm
 
 def test_ma2t_data_scenarios_refuses_a_dataroot_without_labels(tmp_path: Path) -> None:
     from datamodules.nuscenes_reader import DatasetFormatError
-    from datamodules.scenario_stats import scenario_stats
+    from datamodules.synthetic.scenario_stats import scenario_stats
 
     with pytest.raises(DatasetFormatError, match="no synthetic expansion files"):
         scenario_stats(tmp_path)

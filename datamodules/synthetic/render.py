@@ -17,9 +17,9 @@ import numpy as np
 from PIL import Image, ImageDraw
 from scipy.ndimage import minimum_filter
 
-from datamodules.rig import SensorCalibration, camera_rig
 from datamodules.rotations import yaw_matrix
-from datamodules.scene_types import AgentState, Frame, MapGeometry, Prop, SceneLog
+from datamodules.synthetic.rig import SensorCalibration, camera_rig
+from datamodules.synthetic.scene_types import AgentState, Frame, MapGeometry, Prop, SceneLog
 
 TEXTURE_RESOLUTION = 0.15  # metres per texel
 TEXTURE_MARGIN = 40.0
