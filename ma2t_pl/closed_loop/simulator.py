@@ -43,8 +43,9 @@ from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, KEYFRAME_HZ, PLAN_ST
 from datamodules.synthetic import scenarios
 from datamodules.synthetic.agents import PEDESTRIAN, STATIC, Simulation
 from datamodules.synthetic.collisions import box_corners, overlaps
+from datamodules.synthetic.ground import ground_texture
 from datamodules.synthetic.nuscenes_writer import JPEG_QUALITY
-from datamodules.synthetic.render import Renderer, ground_texture, random_lighting
+from datamodules.synthetic.render import Renderer, random_lighting
 from datamodules.synthetic.rig import LIDAR_TRANSLATION, lidar_calibration
 from datamodules.synthetic.roads import APPROACH, LANE_WIDTH, PATH_STEP, lane_offsets
 from datamodules.synthetic.scene_types import Frame

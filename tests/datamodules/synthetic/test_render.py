@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from datamodules.rotations import quaternion_to_matrix
+from datamodules.synthetic.ground import ground_texture
 from datamodules.synthetic.nuscenes_writer import write_dataroot
-from datamodules.synthetic.render import Renderer, ground_texture
+from datamodules.synthetic.render import Renderer
 from datamodules.synthetic.scene_types import AgentState, Frame, MapGeometry, SceneLog
 
 SIZE = (128, 72)

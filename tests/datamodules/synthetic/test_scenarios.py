@@ -13,7 +13,8 @@ from datamodules.rotations import yaw_matrix
 from datamodules.scene_files import synthetic_file
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, STOP_RULE_NAMES
 from datamodules.synthetic.agents import Simulation
-from datamodules.synthetic.render import DEFAULT_LIGHTING, GroundTexture, Renderer
+from datamodules.synthetic.ground import GroundTexture
+from datamodules.synthetic.render import DEFAULT_LIGHTING, Renderer
 from datamodules.synthetic.scenarios import CAMERA_TAGS, CATALOGUE
 from datamodules.synthetic.scene_types import AgentState, Frame, Prop
 from datamodules.synthetic.traffic_control import GREEN, RED, STOP_SIGN, YELLOW, SignalPlan
