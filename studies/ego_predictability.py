@@ -153,7 +153,7 @@ def follow_lead(sim: Simulation, view: LeadView, keyframes: int, lead_accel: boo
 
 def lead_view(sim: Simulation, previous_speed: np.ndarray, ego_accel: float) -> LeadView:
     """The ego's obstacle now, its acceleration from ``previous_speed`` (0.1 s ago: a tracker
-    sees only the past); ``ego_accel`` is the CAN bus's (``world.can_bus``: over the next step)."""
+    sees only the past); ``ego_accel`` is the CAN bus's (``recording.can_bus``: over the next step)."""
     state = sim.state()
     gap, lead_speed, blocker = sim.obstacles(state)  # the ego is vehicle 0
     lead_accel = 0.0

@@ -44,7 +44,8 @@ from planning_headroom import PRIVILEGED_INPUTS, fit_planners  # noqa: E402
 from datamodules.datamodule import NuScenesDataModule  # noqa: E402
 from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE  # noqa: E402
 from datamodules.synthetic.nuscenes_writer import write_dataroot  # noqa: E402
-from datamodules.synthetic.world import SIM_HZ, build_scene, generate_scene  # noqa: E402
+from datamodules.synthetic.recording import generate_scene  # noqa: E402
+from datamodules.synthetic.world import SIM_HZ, build_scene  # noqa: E402
 from ma2t_pl.baselines import BLIND_MAX_STEPS, PLAN_KEYS  # noqa: E402
 
 GREY_IMAGE_SIZE = (16, 9)  # the planners never look at the images

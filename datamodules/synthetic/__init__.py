@@ -6,7 +6,7 @@ the DataModule calls :func:`~datamodules.synthetic.generate.generate_dataroot` w
 dataroot).
 
 The world runs step by step, and both of its users drive it through the same calls: the dataroot
-writer (:func:`~datamodules.synthetic.world.generate_scene`, which records keyframes of the
+writer (:func:`~datamodules.synthetic.recording.generate_scene`, which records keyframes of the
 world's own expert ego) and the closed-loop simulator (``ma2t_pl.closed_loop.simulator``, where a
 policy drives the ego):
 

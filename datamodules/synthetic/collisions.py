@@ -1,12 +1,20 @@
 """Overlap of oriented boxes in the ground plane (separating axis test), vectorised.
 
-The one collision check of the world: the scenario tests assert with it that the expert ego
-never touches another road user, and a closed loop scores infractions with it.
+The one collision check of the world: :func:`expert_collisions` runs a scene with its expert ego
+and lists every contact (the scenario tests assert there is none), and a closed loop scores
+infractions with the same overlap.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+from datamodules.synthetic.world import SIM_HZ
+
+if TYPE_CHECKING:
+    from datamodules.synthetic.world import SceneSetup
 
 
 def box_corners(
@@ -32,3 +40,20 @@ def overlaps(box: np.ndarray, others: np.ndarray, margin: float = 0.0) -> np.nda
     pb = np.einsum("nkd,nbd->nkb", axes, others)
     depth = np.minimum(pa.max(-1), pb.max(-1)) - np.maximum(pa.min(-1), pb.min(-1))
     return (depth > margin).all(axis=1)
+
+
+def expert_collisions(
+    setup: SceneSetup, steps: int, margin: float = 0.05
+) -> list[tuple[float, str]]:
+    """Run ``setup`` for ``steps`` simulation steps; every (time, instance id) at which the
+    ego's box overlaps another road user's by more than ``margin`` metres."""
+    sim, actors = setup.simulation, setup.actors
+    size = np.array([a.size for a in actors])
+    hits = []
+    for _ in range(steps):
+        st = sim.state()
+        corners = box_corners(st.xy, st.yaw, size[:, 0], size[:, 1])
+        for j in np.flatnonzero(overlaps(corners[0], corners[1:], margin)) + 1:
+            hits.append((round(sim.time, 2), actors[j].instance_id))
+        sim.step(1.0 / SIM_HZ, st.xy[0])
+    return hits

@@ -14,9 +14,9 @@ from tqdm import tqdm
 
 from datamodules.spec import DEFAULT_IMAGE_SIZE, SAMPLES_PER_SCENE
 from datamodules.synthetic.nuscenes_writer import write_dataroot
+from datamodules.synthetic.recording import generate_scene
 from datamodules.synthetic.render import render_scene
 from datamodules.synthetic.scene_types import SceneLog
-from datamodules.synthetic.world import generate_scene
 
 RENDER_STREAM = 1  # keeps the renderer's random stream apart from the world's
 

@@ -16,8 +16,9 @@ from datamodules.synthetic.traffic_control import StopControl
 
 @dataclass(frozen=True)
 class Placement:
-    """``spawner`` adds actors to the scene (the world's ``_Spawner``: ``rng``, ``actors``);
-    ``ego`` is its first actor, driving at ``cruise`` m/s on ``layout`` with ``controls``."""
+    """``spawner`` adds actors to the scene (a :class:`~datamodules.synthetic.population.Spawner`:
+    ``rng``, ``actors``); ``ego`` is its first actor, driving at ``cruise`` m/s on ``layout`` with
+    ``controls``."""
 
     spawner: Any
     layout: Layout

@@ -13,8 +13,9 @@ from datamodules.nuscenes_reader import DatasetFormatError, NuScenesTables
 from datamodules.scene_files import can_bus_file
 from datamodules.spec import BEVGrid
 from datamodules.synthetic.nuscenes_writer import write_dataroot
+from datamodules.synthetic.recording import generate_scene
 from datamodules.synthetic.scene_types import CanPose
-from datamodules.synthetic.world import SIM_HZ, generate_scene
+from datamodules.synthetic.world import SIM_HZ
 from tests.datamodules.constructed import EGO_X, make_scene
 from tests.untouched import untouched
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from datamodules.synthetic.agents import STATIC, VEHICLE, Actor, Simulation
-from datamodules.synthetic.collisions import box_corners, overlaps
+from datamodules.synthetic.collisions import box_corners, expert_collisions, overlaps
 from datamodules.synthetic.maneuver_scenarios import CATALOGUE as MANOEUVRES
 from datamodules.synthetic.maneuvers import (
     SHIFT_LENGTH,
@@ -20,7 +20,7 @@ from datamodules.synthetic.maneuvers import (
     time_to_cover,
 )
 from datamodules.synthetic.roads import PATH_EXTENSION, PATH_STEP, resample
-from datamodules.synthetic.world import SIM_HZ, build_scene, expert_collisions
+from datamodules.synthetic.world import SIM_HZ, build_scene
 
 ROAD = 400.0  # m of straight test road
 EGO_START = PATH_EXTENSION + 20.0

@@ -13,12 +13,14 @@ from datamodules.rotations import yaw_matrix
 from datamodules.scene_files import synthetic_file
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, STOP_RULE_NAMES
 from datamodules.synthetic.agents import Simulation
+from datamodules.synthetic.collisions import expert_collisions
 from datamodules.synthetic.ground import GroundTexture
+from datamodules.synthetic.recording import generate_scene
 from datamodules.synthetic.render import DEFAULT_LIGHTING, Renderer
 from datamodules.synthetic.scenarios import CAMERA_TAGS, CATALOGUE
 from datamodules.synthetic.scene_types import AgentState, Frame, Prop
 from datamodules.synthetic.traffic_control import GREEN, RED, STOP_SIGN, YELLOW, SignalPlan
-from datamodules.synthetic.world import SIM_HZ, build_scene, expert_collisions, generate_scene
+from datamodules.synthetic.world import SIM_HZ, build_scene
 from tests.untouched import untouched
 
 STEPS = 230  # a 40-sample scene plus the 3 s its last keyframe's label looks ahead

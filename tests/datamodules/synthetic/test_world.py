@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from datamodules.spec import COMMAND_THRESHOLD_M, PLAN_STEPS
+from datamodules.synthetic.population import MEAN_SIZES
+from datamodules.synthetic.recording import generate_scene
 from datamodules.synthetic.scene_types import SceneLog
-from datamodules.synthetic.world import ANNOTATION_RADIUS, MEAN_SIZES, generate_scene
+from datamodules.synthetic.world import ANNOTATION_RADIUS
 
 
 def _ego(scene: SceneLog) -> tuple[np.ndarray, np.ndarray]:
