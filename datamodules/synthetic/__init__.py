@@ -6,9 +6,9 @@ the DataModule calls :func:`~datamodules.synthetic.generate.generate_dataroot` w
 dataroot).
 
 The world runs step by step, and both of its users drive it through the same calls: the dataroot
-writer (:func:`~datamodules.synthetic.recording.generate_scene`, which records keyframes of the
-world's own expert ego) and the closed-loop simulator (``ma2t_pl.closed_loop.simulator``, where a
-policy drives the ego):
+writer (:func:`~datamodules.synthetic.recording.generate_scene` records keyframes of the world's
+own expert ego) and the closed-loop simulator (``ma2t_pl.closed_loop.simulator``, where a policy
+drives the ego):
 
 1. :func:`~datamodules.synthetic.world.build_scene` ``(seed, index, samples)`` gives a
    :class:`~datamodules.synthetic.world.SceneSetup` at its first instant: the road layout, the
@@ -21,8 +21,9 @@ policy drives the ego):
 3. :func:`~datamodules.synthetic.world.agent_state` turns an actor's state into its annotation and
    :func:`~datamodules.synthetic.traffic_control.props_at` gives the lights and signs at a time:
    together a :class:`~datamodules.synthetic.scene_types.Frame`.
-4. :meth:`~datamodules.synthetic.render.Renderer.render` draws a frame's six camera images with
-   the scene's ground texture and lighting.
+4. :func:`~datamodules.synthetic.render.scene_renderer` ``(setup.map_geometry(), image_size,
+   render_rng(seed, index))`` is the scene's renderer (its ground texture and lighting);
+   :meth:`~datamodules.synthetic.render.Renderer.render` draws a frame's six camera images.
 
 :func:`~datamodules.synthetic.generate.generate_dataroot` runs these for many scenes and writes
 them with :func:`~datamodules.synthetic.nuscenes_writer.write_dataroot`.

@@ -9,7 +9,6 @@ from __future__ import annotations
 from multiprocessing import get_context
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from datamodules.spec import DEFAULT_IMAGE_SIZE, SAMPLES_PER_SCENE
@@ -17,21 +16,20 @@ from datamodules.synthetic.nuscenes_writer import write_dataroot
 from datamodules.synthetic.recording import generate_scene
 from datamodules.synthetic.render import render_scene
 from datamodules.synthetic.scene_types import SceneLog
+from datamodules.synthetic.world import render_rng
 
-RENDER_STREAM = 1  # keeps the renderer's random stream apart from the world's
 
-
-def build_scene(
+def rendered_scene(
     seed: int, index: int, image_size: tuple[int, int], samples_per_scene: int = SAMPLES_PER_SCENE
 ) -> SceneLog:
     """One scene with its six camera images per keyframe."""
     scene = generate_scene(seed, index, samples_per_scene)
-    render_scene(scene, image_size, np.random.default_rng([seed, index, RENDER_STREAM]))
+    render_scene(scene, image_size, render_rng(seed, index))
     return scene
 
 
 def _build(args: tuple[int, int, tuple[int, int], int]) -> SceneLog:
-    return build_scene(*args)
+    return rendered_scene(*args)
 
 
 def generate_dataroot(

@@ -72,7 +72,7 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
                 scenario=scenarios.sample_scenario(setup.controls, time, window, lines[t]),
             )
         )
-    layout.map.stop_lines = [c.geometry() for c in setup.controls]
+    geometry = setup.map_geometry()
     turns = sum(p.kind == "junction" and p.turn != 0 for p in layout.pieces)
     description = (
         f"{setup.road_type} road, {setup.lanes} lane(s) per direction, "
@@ -84,7 +84,7 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
         name,
         description,
         frames,
-        layout.map,
+        geometry,
         can_bus(ego_track, t0),
         setup.scenarios,
     )

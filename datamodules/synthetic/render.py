@@ -20,7 +20,7 @@ from datamodules.rotations import yaw_matrix
 from datamodules.synthetic.ground import GroundTexture, ground_texture
 from datamodules.synthetic.paint import agent_paint, body_colour, prop_paint
 from datamodules.synthetic.rig import SensorCalibration, camera_rig
-from datamodules.synthetic.scene_types import Frame, SceneLog
+from datamodules.synthetic.scene_types import Frame, MapGeometry, SceneLog
 
 MAX_GROUND_DISTANCE = 250.0
 NEAR_PLANE = 0.05
@@ -221,9 +221,17 @@ class _Box:
         self.radius = float(np.linalg.norm(self.half))
 
 
+def scene_renderer(
+    geometry: MapGeometry, image_size: tuple[int, int], rng: np.random.Generator
+) -> Renderer:
+    """The renderer of one scene: its ground texture, then its lighting, drawn from ``rng`` (the
+    scene's :func:`~datamodules.synthetic.world.render_rng`)."""
+    texture = ground_texture(geometry, rng)
+    return Renderer(image_size, texture, random_lighting(rng))
+
+
 def render_scene(scene: SceneLog, image_size: tuple[int, int], rng: np.random.Generator) -> None:
     """Fill ``frame.images`` for every frame of ``scene`` (six cameras, uint8 RGB)."""
-    texture = ground_texture(scene.map, rng)
-    renderer = Renderer(image_size, texture, random_lighting(rng))
+    renderer = scene_renderer(scene.map, image_size, rng)
     for frame in scene.frames:
         frame.images = renderer.render(frame)

@@ -23,7 +23,7 @@ from datamodules.synthetic.agents import PEDESTRIAN, VEHICLE, Actor, ActorState,
 from datamodules.synthetic.placement import Placement
 from datamodules.synthetic.population import Spawner, populate
 from datamodules.synthetic.roads import PATH_EXTENSION, Layout, build_layout
-from datamodules.synthetic.scene_types import AgentState
+from datamodules.synthetic.scene_types import AgentState, MapGeometry
 from datamodules.synthetic.traffic_control import StopControl, junction_controls
 
 # road type -> (lanes per direction, cruise speed range m/s)
@@ -36,6 +36,7 @@ SIM_HZ = 10
 ANNOTATION_RADIUS = 55.0  # metres around the ego within which objects are annotated
 EGO_REAR_AXLE = 1.3  # box centre ahead of the ego frame origin (rear axle), metres
 EGO_HEIGHT = 1.56
+RENDER_STREAM = 1  # keeps the renderer's random stream apart from the world's
 
 
 def _attribute(actor: Actor, speed: float) -> str:
@@ -87,6 +88,17 @@ class SceneSetup:
     simulation: Simulation
     controls: list[StopControl]
     scenarios: list[str]  # the catalogue's scenario names placed in the scene
+
+    def map_geometry(self) -> MapGeometry:
+        """The scene's map with its stop lines, as the renderer draws it and the writer stores it."""
+        self.layout.map.stop_lines = [c.geometry() for c in self.controls]
+        return self.layout.map
+
+
+def render_rng(seed: int, index: int) -> np.random.Generator:
+    """The random stream of scene ``index``'s images (ground texture, lighting), apart from the
+    world's ``default_rng([seed, index])``: a dataroot's images and the closed loop's agree."""
+    return np.random.default_rng([seed, index, RENDER_STREAM])
 
 
 def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCENE) -> SceneSetup:

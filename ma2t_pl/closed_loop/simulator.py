@@ -43,9 +43,8 @@ from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, KEYFRAME_HZ, PLAN_ST
 from datamodules.synthetic import scenarios
 from datamodules.synthetic.agents import PEDESTRIAN, STATIC, Simulation
 from datamodules.synthetic.collisions import box_corners, overlaps
-from datamodules.synthetic.ground import ground_texture
 from datamodules.synthetic.nuscenes_writer import JPEG_QUALITY
-from datamodules.synthetic.render import Renderer, random_lighting
+from datamodules.synthetic.render import Renderer, scene_renderer
 from datamodules.synthetic.rig import LIDAR_TRANSLATION, lidar_calibration
 from datamodules.synthetic.roads import APPROACH, LANE_WIDTH, PATH_STEP, lane_offsets
 from datamodules.synthetic.scene_types import Frame
@@ -56,6 +55,7 @@ from datamodules.synthetic.world import (
     SceneSetup,
     agent_state,
     build_scene,
+    render_rng,
 )
 from datamodules.targets import camera_targets, planning_command
 from ma2t_pl.closed_loop import vehicle
@@ -366,13 +366,10 @@ class ClosedLoop:
     def renderer(self) -> Renderer:
         if self._renderer is None:
             setup, spec = self.route.setup, self.route.spec
-            geometry = setup.layout.map
-            geometry.stop_lines = [c.geometry() for c in setup.controls]
-            # the data's render stream (datamodules.synthetic.generate.RENDER_STREAM): the same
-            # ground texture and lighting as the scene's dataset images
-            rng = np.random.default_rng([spec.seed, spec.index, 1])
-            texture = ground_texture(geometry, rng)
-            self._renderer = Renderer(self.image_size, texture, random_lighting(rng))
+            # the data's render stream: the same ground texture and lighting as the scene's
+            # dataset images
+            rng = render_rng(spec.seed, spec.index)
+            self._renderer = scene_renderer(setup.map_geometry(), self.image_size, rng)
         return self._renderer
 
     def lidar_pose(self, state: VehicleState | None = None) -> Pose:
