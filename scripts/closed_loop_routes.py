@@ -3,7 +3,7 @@
 The rule, so that the set is reproducible and blind to how any policy drives: scene ``index =
 0, 1, 2, ...`` of world seed ``--seed`` (1000; the training data is seed 0) with duration
 ``DURATIONS[index % 5]`` (20, 25, 30, 35 or 40 s) becomes a route
-(:func:`ma2t_pl.closed_loop.simulator.build_route`) unless the world's expert drives less than
+(:func:`ma2t_pl.closed_loop.route_setup.build_route`) unless the world's expert drives less than
 ``MIN_ROUTE_M`` in it; routes are taken in index order until there are ``--routes`` (40) of
 them with at least ``--per-ability`` (8) for every one of Bench2Drive's five abilities; once
 the count is reached, only routes with a missing ability are added. No policy is run: the
@@ -20,8 +20,8 @@ import multiprocessing
 from collections import Counter
 
 from datamodules.spec import ABILITIES
+from ma2t_pl.closed_loop.route_setup import build_route
 from ma2t_pl.closed_loop.routes import ROUTE_SEED, SHORT_NAMES, RouteSpec, route_id
-from ma2t_pl.closed_loop.simulator import build_route
 
 DURATIONS = (20.0, 25.0, 30.0, 35.0, 40.0)
 

@@ -16,8 +16,9 @@ The building blocks, independent of the simulator:
 
 The loop and its use:
 
-* :mod:`~ma2t_pl.closed_loop.simulator`: routes built from the world's scenes, the 20 Hz loop,
-  the policy's observations, the criteria.
+* :mod:`~ma2t_pl.closed_loop.route_setup`: routes built from the world's scenes.
+* :mod:`~ma2t_pl.closed_loop.sensing`: the policy's observations (cameras, CAN bus, command).
+* :mod:`~ma2t_pl.closed_loop.simulator`: the 20 Hz loop and its criteria.
 * :mod:`~ma2t_pl.closed_loop.routes`: the default routes.
 * :mod:`~ma2t_pl.closed_loop.policies`: the world's expert, constant velocity, the blind planner,
   model checkpoints.

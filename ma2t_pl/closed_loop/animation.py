@@ -20,7 +20,8 @@ from PIL import Image, ImageDraw
 from datamodules.synthetic.collisions import box_corners
 
 if TYPE_CHECKING:
-    from ma2t_pl.closed_loop.simulator import KeyframeRecord, Route
+    from ma2t_pl.closed_loop.route_setup import Route
+    from ma2t_pl.closed_loop.simulator import KeyframeRecord
 
 VIEW_M = 70.0
 BEV_PX = 360

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from torch import Tensor
 
-    from ma2t_pl.closed_loop.simulator import Observation
+    from ma2t_pl.closed_loop.sensing import Observation
 
 DEFAULT_SEVERITY = 3
 PGD_NORMS = {"pgd_linf": "linf", "pgd_l2": "l2"}

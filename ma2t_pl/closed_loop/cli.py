@@ -249,8 +249,9 @@ def closed_loop_main(args: list[str]) -> dict[str, Any]:
 def write_animation(spec: PolicySpec, route_id: str, out: Path) -> Path:
     """Run ``route_id`` again with ``spec``'s policy, recording, and write its GIF."""
     from ma2t_pl.closed_loop.animation import write_gif
+    from ma2t_pl.closed_loop.route_setup import build_route
     from ma2t_pl.closed_loop.routes import select_routes as pick
-    from ma2t_pl.closed_loop.simulator import ClosedLoop, build_route
+    from ma2t_pl.closed_loop.simulator import ClosedLoop
 
     route = build_route(pick([route_id])[0])
     run = ClosedLoop(route, image_size=spec.image_size).run(spec.build(), record=True)

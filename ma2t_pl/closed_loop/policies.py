@@ -1,6 +1,6 @@
 """Policies that drive the closed loop: the world's expert, two reference planners and models.
 
-A policy gets an :class:`~ma2t_pl.closed_loop.simulator.Observation` at every keyframe (2 Hz)
+A policy gets an :class:`~ma2t_pl.closed_loop.sensing.Observation` at every keyframe (2 Hz)
 and returns a plan: ``PLAN_STEPS`` = 6 waypoints ``[6, 2]`` in the current lidar frame (x
 right, y forward), 0.5 s apart, the first 0.5 s ahead, as the models' ``plan_traj``. Declare
 ``needs_images`` to get the cameras in the batch and ``history`` for the previous keyframes.
@@ -30,7 +30,8 @@ from ma2t_pl.closed_loop.frames import world_to_lidar
 
 if TYPE_CHECKING:
     from ma2t_pl.closed_loop.attacks import CameraAttack
-    from ma2t_pl.closed_loop.simulator import ClosedLoop, Observation
+    from ma2t_pl.closed_loop.sensing import Observation
+    from ma2t_pl.closed_loop.simulator import ClosedLoop
 
 WAYPOINT_DT = 1.0 / KEYFRAME_HZ
 EXPERT_DT = 0.1  # s: the expert's look-ahead steps the world at its own 10 Hz
@@ -57,7 +58,8 @@ class ExpertPolicy(Policy):
 
     def plan(self, obs: Observation) -> np.ndarray:
         from datamodules.synthetic.world import EGO_REAR_AXLE
-        from ma2t_pl.closed_loop.simulator import LIDAR_AHEAD, fork
+        from ma2t_pl.closed_loop.route_setup import fork
+        from ma2t_pl.closed_loop.sensing import LIDAR_AHEAD
 
         sim = fork(obs.loop.sim)
         sim.ego_pose = None  # the copy's ego drives by its own IDM, from its current s and speed
@@ -98,7 +100,7 @@ class ConstantVelocityPolicy(Policy):
     name = "cv"
 
     def plan(self, obs: Observation) -> np.ndarray:
-        from ma2t_pl.closed_loop.simulator import LIDAR_AHEAD
+        from ma2t_pl.closed_loop.sensing import LIDAR_AHEAD
 
         status = obs.batch["ego_status"][0]
         return arc_plan(float(status[0]), float(status[3]), LIDAR_AHEAD)

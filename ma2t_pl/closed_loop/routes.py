@@ -3,7 +3,7 @@
 A route is a scene of the synthetic world (``datamodules.synthetic.world.build_scene(seed, index,
 samples)``, ``samples = 2 x duration_s``) and the stretch of the ego's lane that the world's own
 expert drives in ``duration_s`` seconds from the scene's start
-(:func:`~ma2t_pl.closed_loop.simulator.build_route`). Its abilities are Bench2Drive's that it
+(:func:`~ma2t_pl.closed_loop.route_setup.build_route`). Its abilities are Bench2Drive's that it
 tests: ``traffic_signs`` when it crosses a stop line (a traffic light or a stop sign),
 ``emergency_brake`` when the world's expert had to brake on it for a red-light runner, a
 pedestrian, a crossing vehicle or a braking lead

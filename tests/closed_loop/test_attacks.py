@@ -16,9 +16,10 @@ from datamodules.spec import CAMERA_NAMES
 from ma2t_pl.cli import console_main, main
 from ma2t_pl.closed_loop.attacks import CameraAttackSpec, parse_attack
 from ma2t_pl.closed_loop.policies import ExpertPolicy, ModelPolicy
+from ma2t_pl.closed_loop.route_setup import build_route
 from ma2t_pl.closed_loop.routes import SMOKE_ROUTES
 from ma2t_pl.closed_loop.runner import PolicySpec
-from ma2t_pl.closed_loop.simulator import ClosedLoop, build_route
+from ma2t_pl.closed_loop.simulator import ClosedLoop
 from ma2t_pl.evaluation.threat import default_image_eps
 from ma2t_pl.evaluation.universal import UniversalPerturbation, load_uap, save_uap
 from tests.conftest import SMALL_IMAGE_SIZE

@@ -21,15 +21,11 @@ from ma2t_pl.closed_loop.policies import (
     Policy,
     arc_plan,
 )
+from ma2t_pl.closed_loop.route_setup import Route, build_route, route_from_setup
 from ma2t_pl.closed_loop.routes import DEFAULT_ROUTES, SMOKE_ROUTES
 from ma2t_pl.closed_loop.scoring import PENALTIES, InfractionKind, route_score
-from ma2t_pl.closed_loop.simulator import (
-    LIDAR_AHEAD,
-    ClosedLoop,
-    Route,
-    build_route,
-    route_from_setup,
-)
+from ma2t_pl.closed_loop.sensing import LIDAR_AHEAD
+from ma2t_pl.closed_loop.simulator import ClosedLoop
 
 RED_ROUTE = SMOKE_ROUTES[1]  # crosses a signalised junction's stop line 35 m after its start
 
