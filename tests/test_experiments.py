@@ -12,7 +12,7 @@ import torch
 
 from ma2t_pl.cli import main
 from ma2t_pl.experiments import EXPERIMENTS, PRESETS, Workspace, get_experiment, get_preset
-from ma2t_pl.experiments.catalogue import BASELINES, TableSpec
+from ma2t_pl.experiments.experiment import BASELINES, TableSpec
 from ma2t_pl.experiments.tables import (
     ResultsCache,
     paired_differences,

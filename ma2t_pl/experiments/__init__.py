@@ -1,6 +1,7 @@
 """The paper's experiments as resumable commands: presets, jobs, the catalogue and its tables."""
 
-from ma2t_pl.experiments.catalogue import EXPERIMENTS, Experiment, TableSpec, get_experiment
+from ma2t_pl.experiments.catalogue import EXPERIMENTS, get_experiment
+from ma2t_pl.experiments.experiment import Experiment, TableSpec
 from ma2t_pl.experiments.jobs import EvalJob, TrainJob, TransferJob, Workspace, run_jobs
 from ma2t_pl.experiments.presets import PRESETS, Preset, Schedule, get_preset
 

@@ -1,6 +1,6 @@
 """An experiment's tables from its evaluation results: values, mean and spread over seeds.
 
-Each cell of a :class:`~ma2t_pl.experiments.catalogue.TableSpec` names, per seed, the
+Each cell of a :class:`~ma2t_pl.experiments.experiment.TableSpec` names, per seed, the
 results file (an eval job), the checkpoint label in it and the attack label; the cell is the
 mean over seeds, with the sample standard deviation when there are several. Transfer cells read
 the strongest transferred attack and name it. Missing values print as ``-``; nothing is
@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ma2t_pl.experiments.catalogue import Experiment, TableSpec
+from ma2t_pl.experiments.experiment import Experiment, TableSpec
 from ma2t_pl.experiments.jobs import Workspace
 
 
