@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from ma2t_pl.experiments import get_preset
-from ma2t_pl.experiments.jobs import JobClaim, Workspace, run_jobs
+from ma2t_pl.experiments.scheduler import JobClaim, run_jobs
+from ma2t_pl.experiments.workspace import Workspace
 
 
 @dataclass(frozen=True)

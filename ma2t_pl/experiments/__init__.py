@@ -2,8 +2,10 @@
 
 from ma2t_pl.experiments.catalogue import EXPERIMENTS, get_experiment
 from ma2t_pl.experiments.experiment import Experiment, TableSpec
-from ma2t_pl.experiments.jobs import EvalJob, TrainJob, TransferJob, Workspace, run_jobs
+from ma2t_pl.experiments.jobs import EvalJob, TrainJob, TransferJob
 from ma2t_pl.experiments.presets import PRESETS, Preset, Schedule, get_preset
+from ma2t_pl.experiments.scheduler import run_jobs
+from ma2t_pl.experiments.workspace import Workspace
 
 __all__ = [
     "EXPERIMENTS",

@@ -19,15 +19,10 @@ from typing import Any
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
 from ma2t_pl.experiments.catalogue import EXPERIMENTS, get_experiment, workspace_root
-from ma2t_pl.experiments.jobs import (
-    EvalJob,
-    TrainJob,
-    TransferJob,
-    Workspace,
-    run_jobs,
-    unique_jobs,
-)
+from ma2t_pl.experiments.jobs import EvalJob, TrainJob, TransferJob
 from ma2t_pl.experiments.presets import PRESETS, Preset, get_preset
+from ma2t_pl.experiments.scheduler import run_jobs, unique_jobs
+from ma2t_pl.experiments.workspace import Workspace
 from ma2t_pl.models.registry import MODELS
 
 

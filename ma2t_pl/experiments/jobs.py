@@ -1,25 +1,20 @@
-"""The steps an experiment is made of (train, evaluate, transfer) and how each runs exactly once.
+"""The steps an experiment is made of: train, evaluate, transfer.
 
 Every step writes its result file last and atomically (``done.json`` of a training run,
 ``results.json`` of an evaluation), so "the file exists" means "the step finished": a rerun of
-the experiment skips it. A training run killed half way resumes from its ``last.ckpt``.
+the experiment skips it (:mod:`~ma2t_pl.experiments.scheduler` runs each step once). A training
+run killed half way resumes from its ``last.ckpt``.
 
 Training goes through the project's own ``ma2t fit``: the step writes a complete LightningCLI
-config (the method's shipped file, ``ma2t_pl/configs/``, with the preset's data, schedule and paths filled
-in) to ``<out>/configs/<job>.yaml`` and runs ``ma2t fit --config`` on it, so any run of an
-experiment can be repeated or moved to a cluster on its own with that one file. Under DDP (e.g.
-``srun`` with several tasks) every rank runs every step; only rank 0 writes result files, and
-which steps to skip is decided once, before any runs, so all ranks agree. Single processes
-claim each step right before running it (``running.lock``), so several experiment commands
-can share one output folder and its common steps.
+config (the method's shipped file, ``ma2t_pl/configs/``, with the preset's data, schedule and
+paths filled in) to ``<out>/configs/<job>.yaml`` and runs ``ma2t fit --config`` on it, so any run
+of an experiment can be repeated or moved to a cluster on its own with that one file. Under DDP
+(e.g. ``srun`` with several tasks) every rank runs every step; only rank 0 writes result files.
 """
 
 from __future__ import annotations
 
 import copy
-import json
-import os
-import shutil
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -29,95 +24,20 @@ from typing import TYPE_CHECKING, Any
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 
-from ma2t_pl.checkpoints import class_path, load_model
+from ma2t_pl.checkpoints import load_model
 from ma2t_pl.config_files import config_file
 from ma2t_pl.evaluation.report import write_tables
 from ma2t_pl.evaluation.runner import evaluate, transfer_attacks
 from ma2t_pl.evaluation.specs import AttackSettings, parse_attacks
 from ma2t_pl.evaluation.trainer import EvaluationRun
 from ma2t_pl.experiments.presets import Preset, Schedule
+from ma2t_pl.experiments.workspace import Workspace, write_json
 from ma2t_pl.lightning_cli import lightning_main
-from ma2t_pl.models.registry import model_class
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
 
 METHODS: tuple[str, ...] = ("vanilla", "ma2t", "fat", "p1", "p2", "pinf")
-
-
-@dataclass
-class Workspace:
-    """The output folder of a preset's experiments and how to run their steps."""
-
-    root: Path
-    preset: Preset
-    accelerator: str = "auto"
-    devices: int | str = 1
-    num_nodes: int = 1
-    progress: bool = True
-
-    @property
-    def runs(self) -> Path:
-        return self.root / "runs"
-
-    @property
-    def evals(self) -> Path:
-        return self.root / "eval"
-
-    def checkpoint(self, ref: str) -> Path:
-        """``job`` -> its ``last.ckpt``; ``job@epoch-02`` -> that epoch's checkpoint."""
-        job, _, tag = ref.partition("@")
-        return self.runs / job / "checkpoints" / f"{tag or 'last'}.ckpt"
-
-    def data_root(self) -> str | None:
-        """The dataroot of the preset: generated once under the workspace, or the default."""
-        spec = self.preset.generated
-        if spec is None:
-            return None
-        root = self.root / "data" / "nuscenes"
-        if not root.exists():
-            from datamodules.synthetic.generate import generate_dataroot
-
-            tmp = root.with_name(f".nuscenes.tmp-{os.getpid()}")
-            shutil.rmtree(tmp, ignore_errors=True)
-            generate_dataroot(
-                tmp,
-                scenes=spec.scenes,
-                seed=spec.seed,
-                image_size=spec.image_size,
-                version=spec.version,
-                workers=1,
-                samples_per_scene=spec.samples_per_scene,
-            )
-            try:
-                os.rename(tmp, root)
-            except OSError:  # another rank was first
-                shutil.rmtree(tmp, ignore_errors=True)
-        return str(root)
-
-    def data_section(self) -> dict[str, Any]:
-        cache = str(self.root / "cache") if self.preset.generated else None
-        return self.preset.data_section(self.data_root(), cache)
-
-    def datamodule(self) -> Any:
-        from datamodules.datamodule import NuScenesDataModule
-
-        return NuScenesDataModule(**self.data_section())
-
-    def model_section(self, model: str) -> tuple[str, dict[str, Any]]:
-        """(class path, init args) of a registered model, with the preset's arguments."""
-        cls = model_class(model)
-        return class_path(cls), dict(self.preset.model_args.get(model, {}))
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Rank 0 writes ``data`` to ``path`` via a temporary file, so a reader never sees half."""
-    if rank_zero_only.rank != 0:
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------- training
@@ -379,164 +299,6 @@ def evaluation_run(ws: Workspace) -> EvaluationRun:
 
 
 Job = TrainJob | EvalJob | TransferJob
-
-
-def unique_jobs(jobs: Sequence[Job]) -> dict[str, Job]:
-    """The jobs by name, in first-seen order; one name must always mean the same job."""
-    unique: dict[str, Job] = {}
-    for job in jobs:
-        if job.name in unique and unique[job.name] != job:
-            raise ValueError(f"two different jobs are both named {job.name!r}")
-        unique[job.name] = job
-    return unique
-
-
-def _single_process() -> bool:
-    """True unless this process is one rank of several (torchrun, srun, Lightning's launcher)."""
-    sizes = (os.environ.get(k, "1") for k in ("WORLD_SIZE", "SLURM_NTASKS", "LOCAL_WORLD_SIZE"))
-    return all(int(size) <= 1 for size in sizes if size.isdigit())
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    return True
-
-
-class JobClaim:
-    """``running.lock`` beside a job's result file: one process runs a job, the others do not.
-
-    Two ``ma2t experiment`` processes on one output folder (e.g. one per core) may share jobs
-    (every experiment starts from the vanilla run). The first to reach a job creates the lock
-    (``O_EXCL``) with its host and pid; the others move on to jobs nobody holds and come back
-    for its result. A lock whose process is gone (same host, pid not alive: a killed run) is
-    taken over, so an interrupted experiment still resumes. A lock of another host cannot be
-    checked: the waiting process says which file to delete if that host's run is dead.
-    """
-
-    poll_s: float = 10.0  # how often a process with nothing else to run looks again
-
-    def __init__(self, done_file: Path) -> None:
-        self.lock = done_file.with_name("running.lock")
-        self.done_file = done_file
-        self.held = False
-
-    def try_acquire(self) -> str:
-        """``"held"`` (this process now runs the job), ``"done"`` or ``"busy"`` (held elsewhere)."""
-        self.lock.parent.mkdir(parents=True, exist_ok=True)
-        host = os.uname().nodename
-        while True:
-            if self.done_file.exists():
-                return "done"
-            try:
-                fd = os.open(self.lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
-                owner = self._owner()
-                if owner is not None and owner[0] == host and not _pid_alive(owner[1]):
-                    self.lock.unlink(missing_ok=True)  # its process was killed: take it over
-                    continue
-                return "busy"
-            with os.fdopen(fd, "w") as f:
-                f.write(f"{host} {os.getpid()}\n")
-            if self.done_file.exists():
-                # the owner finished between our look and our lock (it writes the result, then
-                # releases): without this second look the job would run twice
-                self.lock.unlink(missing_ok=True)
-                return "done"
-            self.held = True
-            return "held"
-
-    def owner_text(self) -> str:
-        owner = self._owner()
-        return f"{owner[0]} pid {owner[1]}" if owner is not None else "another process"
-
-    def _owner(self) -> tuple[str, int] | None:
-        try:
-            host, pid = self.lock.read_text().split()
-            return host, int(pid)
-        except (OSError, ValueError):
-            return None  # being written, or unreadable: wait and look again
-
-    def release(self) -> None:
-        if self.held:
-            self.lock.unlink(missing_ok=True)
-            self.held = False
-
-
-def run_jobs(jobs: Sequence[Job], ws: Workspace, log: Any = print) -> dict[str, dict[str, Any]]:
-    """Run the jobs not finished yet; returns every job's record by name, in order.
-
-    A job name may appear in several experiments; it runs once. In a single process, each job
-    is claimed right before it runs (:class:`JobClaim`): a job another process holds is left to
-    it, and this process runs the first later job whose inputs (``needs()``) are finished, so
-    parallel experiment processes on one output folder share the work and never run a job
-    twice. Under DDP the jobs run strictly in order, the finished ones decided before the
-    first runs, so every rank takes the same decisions.
-    """
-    unique = unique_jobs(jobs)
-    index = {name: k for k, name in enumerate(unique, start=1)}
-    pending = [name for name, job in unique.items() if not job.done_file(ws).exists()]
-    for name in unique:
-        if name not in pending:
-            log(f"[{index[name]}/{len(unique)}] {_kind(unique[name])} {name}: done, skipped")
-    single = _single_process()
-    told: set[str] = set()  # the busy jobs already reported
-    while pending:
-        name, state, claim = (
-            (pending[0], "held", None) if not single else _next_job(unique, pending, ws, told, log)
-        )
-        if name is None:
-            time.sleep(JobClaim.poll_s)
-            continue
-        job, label = unique[name], f"[{index[name]}/{len(unique)}] {_kind(unique[name])} {name}"
-        pending.remove(name)
-        if state == "done":
-            log(f"{label}: done by another process")
-            continue
-        log(f"{label}: running")
-        try:
-            job.run(ws)
-        finally:
-            if claim is not None:  # the lock _next_job took
-                claim.release()
-        if not job.done_file(ws).exists() and rank_zero_only.rank == 0:
-            raise RuntimeError(f"job {name} finished without writing {job.done_file(ws)}")
-    if rank_zero_only.rank != 0:
-        return {}
-    return {name: json.loads(job.done_file(ws).read_text()) for name, job in unique.items()}
-
-
-def _next_job(
-    unique: Mapping[str, Job], pending: list[str], ws: Workspace, told: set[str], log: Any
-) -> tuple[str | None, str, JobClaim | None]:
-    """The first pending job whose inputs are finished and that is not held elsewhere.
-
-    Returns ``(name, "held", claim)`` with the claim taken, ``(name, "done", claim)`` for a job
-    another process finished meanwhile, or ``(None, "busy", None)`` when every runnable job is
-    held elsewhere.
-    """
-    for name in pending:
-        if any(dep in pending for dep in unique[name].needs() if dep != name):
-            continue  # an input is still to be made, here or by another process
-        claim = JobClaim(unique[name].done_file(ws))
-        state = claim.try_acquire()
-        if state != "busy":
-            return name, state, claim
-        if name not in told:
-            told.add(name)
-            log(
-                f"{name}: run by {claim.owner_text()}; going on with other jobs "
-                f"({claim.lock}: delete it if that run is dead)"
-            )
-    return None, "busy", None
-
-
-def _kind(job: Job) -> str:
-    return type(job).__name__.removesuffix("Job").lower()
 
 
 def job_of(ref: str) -> str:

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from ma2t_pl.experiments.experiment import Experiment, TableSpec
-from ma2t_pl.experiments.jobs import Workspace
+from ma2t_pl.experiments.workspace import Workspace
 
 
 class ResultsCache:
