@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from datamodules.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, Simulation
-from datamodules.roads import PATH_EXTENSION, resample
 from datamodules.spec import ABILITIES, CAMERA_NAMES, DEFAULT_IMAGE_SIZE, PLAN_STEPS
-from datamodules.traffic_control import TRAFFIC_LIGHT, SignalPlan, line_crossing
+from datamodules.synthetic.agents import PEDESTRIAN, STATIC, VEHICLE, Actor, Simulation
+from datamodules.synthetic.roads import PATH_EXTENSION, resample
+from datamodules.synthetic.traffic_control import TRAFFIC_LIGHT, SignalPlan, line_crossing
 from ma2t_pl.closed_loop.frames import world_to_lidar
 from ma2t_pl.closed_loop.policies import (
     ConstantVelocityPolicy,
@@ -21,15 +21,11 @@ from ma2t_pl.closed_loop.policies import (
     Policy,
     arc_plan,
 )
+from ma2t_pl.closed_loop.route_setup import Route, build_route, route_from_setup
 from ma2t_pl.closed_loop.routes import DEFAULT_ROUTES, SMOKE_ROUTES
 from ma2t_pl.closed_loop.scoring import PENALTIES, InfractionKind, route_score
-from ma2t_pl.closed_loop.simulator import (
-    LIDAR_AHEAD,
-    ClosedLoop,
-    Route,
-    build_route,
-    route_from_setup,
-)
+from ma2t_pl.closed_loop.sensing import LIDAR_AHEAD
+from ma2t_pl.closed_loop.simulator import ClosedLoop
 
 RED_ROUTE = SMOKE_ROUTES[1]  # crosses a signalised junction's stop line 35 m after its start
 

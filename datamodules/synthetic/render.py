@@ -1,0 +1,237 @@
+"""Camera images of a scene by ray casting: textured ground plane, shaded 3D boxes, sky.
+
+Every pixel's ray (from the rig's intrinsics and extrinsics) is intersected with the ground
+plane ``z = 0``, where a raster of the scene's map supplies the colour (asphalt, lane markings,
+zebra crossings, sidewalk, grass), and with every annotated box by the slab method, so depth and
+occlusion are exact and an object's image position and size follow from its box and the camera.
+Rays that hit nothing see the sky. Pixels are supersampled and averaged to soften edges. The
+ground texture is :mod:`~datamodules.synthetic.ground`'s, the boxes' surfaces
+:mod:`~datamodules.synthetic.paint`'s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from datamodules.rotations import yaw_matrix
+from datamodules.synthetic.ground import GroundTexture, ground_texture
+from datamodules.synthetic.paint import agent_paint, body_colour, prop_paint
+from datamodules.synthetic.rig import SensorCalibration, camera_rig
+from datamodules.synthetic.scene_types import Frame, MapGeometry, SceneLog
+
+MAX_GROUND_DISTANCE = 250.0
+NEAR_PLANE = 0.05
+# the 12 edges of a box, as index pairs into corners ordered by (sx, sy, sz) in {-1, 1}^3
+_EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """Scene-wide illumination."""
+
+    sun: np.ndarray  # unit vector towards the sun, global frame
+    ambient: float
+    exposure: float
+    sky_top: np.ndarray
+    sky_horizon: np.ndarray
+
+
+def random_lighting(rng: np.random.Generator) -> Lighting:
+    elevation, azimuth = rng.uniform(np.deg2rad(20), np.deg2rad(70)), rng.uniform(-np.pi, np.pi)
+    overcast = rng.uniform(0.0, 1.0)
+    sun = np.array(
+        [
+            np.cos(elevation) * np.cos(azimuth),
+            np.cos(elevation) * np.sin(azimuth),
+            np.sin(elevation),
+        ]
+    )
+    clear_top, grey = np.array([70, 120, 200]), np.array([165, 170, 178])
+    return Lighting(
+        sun=sun,
+        ambient=float(0.35 + 0.3 * overcast),
+        exposure=float(rng.uniform(0.85, 1.1)),
+        sky_top=(clear_top * (1 - overcast) + grey * overcast).astype(np.float32),
+        sky_horizon=np.array([200, 210, 220], dtype=np.float32),
+    )
+
+
+DEFAULT_LIGHTING = Lighting(
+    sun=np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93]),
+    ambient=0.45,
+    exposure=1.0,
+    sky_top=np.array([70, 120, 200], dtype=np.float32),
+    sky_horizon=np.array([200, 210, 220], dtype=np.float32),
+)
+
+
+class Renderer:
+    """Renders frames of one scene for a fixed rig; ray directions are computed once."""
+
+    def __init__(
+        self,
+        image_size: tuple[int, int],
+        texture: GroundTexture,
+        lighting: Lighting = DEFAULT_LIGHTING,
+        supersample: int = 2,
+    ) -> None:
+        self.rig: list[SensorCalibration] = camera_rig(image_size)
+        self.width, self.height = image_size
+        self.ss = supersample
+        self.texture, self.lighting = texture, lighting
+        k = supersample
+        u = (np.arange(self.width * k) + 0.5) / k - 0.5
+        v = (np.arange(self.height * k) + 0.5) / k - 0.5
+        uu, vv = np.meshgrid(u, v)
+        self.rays = []  # per camera: ego-frame directions [Hs, Ws, 3], origin [3], cam -> ego
+        pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+        for cam in self.rig:
+            d_ego = pix @ np.linalg.inv(cam.intrinsic).T @ cam.rotation_matrix.T
+            d_ego /= np.linalg.norm(d_ego, axis=-1, keepdims=True)
+            self.rays.append((d_ego, np.array(cam.translation), cam.rotation_matrix))
+        # the sky only depends on a ray's elevation, which the ego's yaw does not change
+        self.skies = []
+        for d_ego, _, _ in self.rays:
+            up = np.clip(d_ego[..., 2], 0.0, 1.0)[..., None] ** 0.6
+            self.skies.append(
+                (lighting.sky_horizon * (1 - up) + lighting.sky_top * up).astype(np.float32)
+            )
+
+    def render(self, frame: Frame) -> dict[str, np.ndarray]:
+        """The six camera images of ``frame`` (uint8 RGB, ``CAMERA_NAMES`` keys)."""
+        rot = yaw_matrix(frame.ego_yaw)
+        ego_t = np.asarray(frame.ego_translation, dtype=np.float64)
+        boxes = [
+            _Box(a.center, a.size, a.yaw, agent_paint(a, body_colour(a))) for a in frame.agents
+        ]
+        boxes += [_Box(p.center, p.size, p.yaw, prop_paint(p)) for p in frame.props]
+        images = {}
+        for cam, (d_ego, t_cam, r_cam), sky in zip(self.rig, self.rays, self.skies, strict=True):
+            origin = ego_t + rot @ t_cam
+            dirs = d_ego @ rot.T
+            img, zbuf = self._ground(origin, dirs, sky)
+            world_to_cam = rot @ r_cam  # row vectors: p_cam = (p - origin) @ world_to_cam
+            for box in boxes:
+                self._draw_box(box, cam, (origin, world_to_cam), dirs, img, zbuf)
+            k = self.ss
+            img = img.reshape(self.height, k, self.width, k, 3).mean(axis=(1, 3))
+            images[cam.channel] = np.clip(img * self.lighting.exposure + 0.5, 0, 255).astype(
+                np.uint8
+            )
+        return images
+
+    def _ground(
+        self, origin: np.ndarray, dirs: np.ndarray, sky: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sky and textured ground colours, and the ground depth as the initial z-buffer."""
+        lt = self.lighting
+        dz = dirs[..., 2]
+        ground = dz < -1e-6
+        t = np.where(ground, -origin[2] / np.where(ground, dz, -1.0), np.inf)
+        near = t < MAX_GROUND_DISTANCE
+        img = sky.copy()
+        tn = t[near]
+        hit = origin[:2] + tn[:, None] * dirs[near][:, :2]
+        colour = self.texture.lookup(hit[:, 0], hit[:, 1])
+        shade = lt.ambient + (1 - lt.ambient) * max(lt.sun[2], 0.0)
+        haze = (1 - np.exp(-tn / 180.0))[:, None]
+        img[near] = colour * shade * (1 - haze) + lt.sky_horizon * haze
+        return img, np.where(near, t, np.inf)
+
+    def _draw_box(self, box: _Box, cam: SensorCalibration, pose, dirs, img, zbuf) -> None:
+        origin, world_to_cam = pose
+        centre_cam = (box.centre - origin) @ world_to_cam
+        if centre_cam[2] + box.radius < NEAR_PLANE:
+            return  # entirely behind the camera
+        pts = _clip_to_front((box.corners - origin) @ world_to_cam, NEAR_PLANE)
+        if len(pts) == 0:
+            return
+        hs, ws = dirs.shape[:2]
+        uv = pts @ cam.intrinsic.T
+        uv = uv[:, :2] / uv[:, 2:]
+        k = self.ss
+        c0 = max(int(np.floor((uv[:, 0].min() + 0.5) * k)) - 1, 0)
+        c1 = min(int(np.ceil((uv[:, 0].max() + 0.5) * k)) + 1, ws)
+        r0 = max(int(np.floor((uv[:, 1].min() + 0.5) * k)) - 1, 0)
+        r1 = min(int(np.ceil((uv[:, 1].max() + 0.5) * k)) + 1, hs)
+        if c0 >= c1 or r0 >= r1:
+            return
+        d = dirs[r0:r1, c0:c1].reshape(-1, 3) @ box.rotation  # box frame
+        o = (origin - box.centre) @ box.rotation
+        inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
+        t1, t2 = (-box.half - o) * inv, (box.half - o) * inv
+        t_lo, t_hi = np.minimum(t1, t2), np.maximum(t1, t2)
+        t_near = np.maximum(np.maximum(t_lo[:, 0], t_lo[:, 1]), t_lo[:, 2])
+        t_far = np.minimum(np.minimum(t_hi[:, 0], t_hi[:, 1]), t_hi[:, 2])
+        sub_z = zbuf[r0:r1, c0:c1].reshape(-1)
+        hit = (t_near <= t_far) & (t_near > 0) & (t_near < sub_z)
+        if not hit.any():
+            return
+        idx = np.flatnonzero(hit)
+        axis = t_lo[idx].argmax(axis=1)
+        normal_local = np.zeros((len(idx), 3))
+        normal_local[np.arange(len(idx)), axis] = -np.sign(d[idx, axis])
+        local = o + t_near[idx, None] * d[idx]
+        local[:, 2] += box.half[2]
+        albedo, emissive = box.paint(local, axis, normal_local)
+        lt = self.lighting
+        diffuse = np.clip((normal_local @ box.rotation.T) @ lt.sun, 0.0, 1.0)
+        shade = (lt.ambient + (1 - lt.ambient) * diffuse)[:, None]
+        colour = np.where(emissive[:, None], albedo, albedo * shade)
+        sub_img = img[r0:r1, c0:c1].reshape(-1, 3)
+        sub_img[idx] = colour
+        sub_z[idx] = t_near[idx]
+        img[r0:r1, c0:c1] = sub_img.reshape(r1 - r0, c1 - c0, 3)
+        zbuf[r0:r1, c0:c1] = sub_z.reshape(r1 - r0, c1 - c0)
+
+
+def _clip_to_front(pts: np.ndarray, near: float) -> np.ndarray:
+    """Corners in front of the near plane plus the points where box edges cross it: their
+    projections bound the visible part of the box."""
+    front = pts[pts[:, 2] > near]
+    a, b = pts[_EDGES[:, 0]], pts[_EDGES[:, 1]]
+    crosses = (a[:, 2] > near) != (b[:, 2] > near)
+    f = (near - a[crosses, 2]) / (b[crosses, 2] - a[crosses, 2])
+    cut = a[crosses] + f[:, None] * (b[crosses] - a[crosses])
+    cut[:, 2] = near
+    return np.concatenate([front, cut])
+
+
+class _Box:
+    """A box in the global frame, prepared for ray tests; ``paint(local, axis, normal)`` gives
+    the albedo of hit points (box frame, z from the bottom) and which of them glow."""
+
+    def __init__(
+        self,
+        centre: tuple[float, float, float],
+        size: tuple[float, float, float],
+        yaw: float,
+        paint: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        w, length, h = size
+        self.paint = paint
+        self.centre = np.asarray(centre, dtype=np.float64)
+        self.rotation = yaw_matrix(yaw)
+        self.half = np.array([length / 2, w / 2, h / 2])
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        self.corners = self.centre + (signs * self.half) @ self.rotation.T
+        self.radius = float(np.linalg.norm(self.half))
+
+
+def scene_renderer(
+    geometry: MapGeometry, image_size: tuple[int, int], rng: np.random.Generator
+) -> Renderer:
+    """The renderer of one scene: its ground texture, then its lighting, drawn from ``rng`` (the
+    scene's :func:`~datamodules.synthetic.world.render_rng`)."""
+    texture = ground_texture(geometry, rng)
+    return Renderer(image_size, texture, random_lighting(rng))
+
+
+def render_scene(scene: SceneLog, image_size: tuple[int, int], rng: np.random.Generator) -> None:
+    """Fill ``frame.images`` for every frame of ``scene`` (six cameras, uint8 RGB)."""
+    renderer = scene_renderer(scene.map, image_size, rng)
+    for frame in scene.frames:
+        frame.images = renderer.render(frame)
