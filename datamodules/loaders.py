@@ -68,11 +68,10 @@ class ResumableLoader(DataLoader):
             offset = 0
 
     def state_dict(self) -> dict[str, int]:
-        return {
-            "epoch": self.sampler.epoch,
-            "batches_done": self.batches_done,
-            "replays": self.replays,
-        }
+        state = {"epoch": self.sampler.epoch, "batches_done": self.batches_done}
+        if self.replays != 1:  # only free training's loaders replay; others keep the plain state
+            state["replays"] = self.replays
+        return state
 
     def load_state_dict(self, state: dict[str, int]) -> None:
         assert self.batch_size is not None
