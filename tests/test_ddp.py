@@ -1,4 +1,4 @@
-"""MA2T, a baseline (Pinf), vanilla training and MA2T with the warm-start and free schedules
+"""MA2T, a baseline (Pinf), vanilla training and (slow) MA2T with the warm-start and free schedules
 keep both ranks identical under 2-process DDP (the warm-start noise store included).
 
 Lightning's ``ddp`` relaunches ``sys.argv``, so the fits run in ``tests/harness/ddp_check.py``, started
@@ -22,30 +22,55 @@ SCRIPT = REPO / "tests" / "harness" / "ddp_check.py"
 STEPS = 6
 
 
-@pytest.fixture(scope="module")
-def reports(small_dataroot: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    workdir = tmp_path_factory.mktemp("ddp")
-    cmd = [sys.executable, str(SCRIPT), f"--dataroot={small_dataroot}", f"--workdir={workdir}"]
+CI_MODES = ("ma2t", "pinf", "vanilla")
+SCHEDULE_MODES = ("warm_start", "free")  # slow: two more 2-process fits
+
+
+def run_modes(dataroot: Path, workdir: Path, modes: tuple[str, ...]) -> dict:
+    cmd = [sys.executable, str(SCRIPT), f"--dataroot={dataroot}", f"--workdir={workdir}"]
     done = subprocess.run(
-        [*cmd, f"--steps={STEPS}", "--interval=2"], capture_output=True, text=True, timeout=600
+        [*cmd, f"--steps={STEPS}", "--interval=2", "--modes", *modes],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert done.returncode == 0, done.stderr[-4000:]
     return {
         (mode, rank): json.loads((workdir / f"{mode}_rank{rank}.json").read_text())
-        for mode in ("ma2t", "pinf", "vanilla", "warm_start", "free")
+        for mode in modes
         for rank in (0, 1)
     }
 
 
-@pytest.mark.parametrize("mode", ["ma2t", "pinf", "vanilla", "warm_start", "free"])
-@pytest.mark.parametrize("rank", [0, 1])
-def test_both_ranks_end_with_the_same_parameters(reports: dict, mode: str, rank: int):
-    report = reports[mode, rank]
+@pytest.fixture(scope="module")
+def reports(small_dataroot: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    return run_modes(small_dataroot, tmp_path_factory.mktemp("ddp"), CI_MODES)
+
+
+@pytest.fixture(scope="module")
+def schedule_reports(small_dataroot: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    return run_modes(small_dataroot, tmp_path_factory.mktemp("ddp_schedules"), SCHEDULE_MODES)
+
+
+def check_ranks_equal(report: dict, rank: int) -> None:
     assert report["world_size"] == 2 and report["rank"] == rank
     assert report["global_step"] == STEPS and report["steps_equal"]
     assert report["disjoint_samples"] and report["samples"] == 2 * STEPS
     assert report["params_moved"] and report["params_equal"]
     assert report["loss_weights_equal"] and report["dwaa_equal"]
+
+
+@pytest.mark.parametrize("mode", CI_MODES)
+@pytest.mark.parametrize("rank", [0, 1])
+def test_both_ranks_end_with_the_same_parameters(reports: dict, mode: str, rank: int):
+    check_ranks_equal(reports[mode, rank], rank)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", SCHEDULE_MODES)
+@pytest.mark.parametrize("rank", [0, 1])
+def test_schedules_keep_both_ranks_equal(schedule_reports: dict, mode: str, rank: int):
+    check_ranks_equal(schedule_reports[mode, rank], rank)
 
 
 def test_ma2t_ranks_share_moved_dwaa_weights(reports: dict):
@@ -56,11 +81,14 @@ def test_ma2t_ranks_share_moved_dwaa_weights(reports: dict):
     assert reports["ma2t", 0]["loss_weights"] == reports["ma2t", 1]["loss_weights"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rank", [0, 1])
-def test_warm_start_store_holds_every_sample_on_both_ranks(reports: dict, rank: int):
+def test_warm_start_store_holds_every_sample_on_both_ranks(
+    reports: dict, schedule_reports: dict, rank: int
+):
     # batch 2 per rank: each step trains all 4 samples, half on each rank, and a sample moves
     # between ranks with the epoch's shuffle; each rank must hold all 4, identical bit for bit
-    report = reports["warm_start", rank]
+    report = schedule_reports["warm_start", rank]
     assert report["warm_start_samples"] == 4 and report["warm_start_equal"]
     assert reports["ma2t", rank]["warm_start_samples"] is None
 
