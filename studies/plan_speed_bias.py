@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -28,10 +29,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from datamodules.datamodule import NuScenesDataModule
-from ma2t_pl.checkpoints import load_model
-from ma2t_pl.closed_loop.controller import ControllerConfig, desired_speed
-from ma2t_pl.closed_loop.policies import load_blind_planner
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from planning_headroom import add_data_arguments  # noqa: E402
+
+from datamodules.datamodule import NuScenesDataModule  # noqa: E402
+from ma2t_pl.checkpoints import load_model  # noqa: E402
+from ma2t_pl.closed_loop.controller import ControllerConfig, desired_speed  # noqa: E402
+from ma2t_pl.closed_loop.policies import load_blind_planner  # noqa: E402
 
 SPEED_BINS = ((0.0, 0.3), (0.3, 3.0), (3.0, 6.0), (6.0, 40.0))  # m/s, current speed
 STANDING = 0.3  # m/s
@@ -87,18 +92,15 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--ckpt", action="append", default=[], type=Path, help="repeatable")
     parser.add_argument("--blind-planner", type=Path, default=None)
-    parser.add_argument("--dataroot", default=None, help="default: the synthetic default data")
-    parser.add_argument("--version", default="v1.0-trainval")
-    parser.add_argument("--val-scenes", type=int, default=8)
+    add_data_arguments(parser)
     args = parser.parse_args(argv)
     if not args.ckpt and args.blind_planner is None:
         parser.error("give at least one --ckpt or --blind-planner")
     planners: dict[str, Planner] = {}
     for path in args.ckpt:
         model = load_model(path)
-        planners[path.parent.parent.name or path.stem] = lambda batch, m=model: m(batch).outputs[
-            "plan_traj"
-        ]
+        name = path.parent.parent.name or path.stem  # runs/<name>/checkpoints/last.ckpt
+        planners[name] = lambda batch, m=model: m(batch).outputs["plan_traj"]
     if args.blind_planner is not None:
         planners["blind"] = load_blind_planner(args.blind_planner).plan
     dm = NuScenesDataModule(
