@@ -40,6 +40,7 @@ from datamodules.spec import (
     DEFAULT_IMAGE_SIZE,
     MAX_HISTORY,
     SYNTHETIC_SCENES,
+    SYNTHETIC_VAL_SCENES,
     BEVGrid,
 )
 
@@ -49,7 +50,7 @@ from datamodules.spec import (
 # their centrelines and the lane graph in the map expansion, every other file as in v2; v4: the
 # scenario world: traffic lights, stop signs, brake lamps, the synthetic expansion's labels; v5:
 # the manoeuvres: overtaking, merging and give-way scenes, their tags in the labels).
-SYNTHETIC_FORMAT = "v5"
+SYNTHETIC_FORMAT = "v6"
 
 
 def official_split(version: str) -> tuple[set[str], set[str]]:
@@ -100,7 +101,7 @@ class NuScenesDataModule(LightningDataModule):
         num_workers: int = 2,
         cache_dir: str | None = None,
         split: str = "tail",
-        val_scenes: int = 8,
+        val_scenes: int = SYNTHETIC_VAL_SCENES,
         val_stride: int = 1,
         generate_if_missing: bool = False,
         synthetic_scenes: int = SYNTHETIC_SCENES,

@@ -146,8 +146,9 @@ STOP_RULE_NONE, STOP_RULE_RED_LIGHT, STOP_RULE_STOP_SIGN = 0, 1, 2
 STOP_RULE_NAMES: tuple[str, ...] = ("none", "red_light", "stop_sign")
 
 KEYFRAME_HZ = 2.0
-SAMPLES_PER_SCENE = 40  # 20 s at 2 Hz
-SYNTHETIC_SCENES = 56  # the default synthetic dataset: 48 training and 8 validation scenes
+SAMPLES_PER_SCENE = 20  # 10 s at 2 Hz: many short scenes, each around its scenarios
+SYNTHETIC_SCENES = 280  # the default synthetic dataset: 240 training and 40 validation scenes
+SYNTHETIC_VAL_SCENES = 40
 AGENT_FUTURE_STEPS = 12  # 6 s
 PLAN_STEPS = 6  # 3 s
 OCC_FRAMES = 5  # current + 4 future

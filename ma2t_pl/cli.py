@@ -69,7 +69,7 @@ def data_main(args: list[str]) -> None:
     sub = parser.add_subparsers(dest="action", required=True)
     gen = sub.add_parser("generate", help="write a synthetic nuScenes-format dataroot")
     gen.add_argument("--out", type=Path, required=True, help="dataroot folder to create")
-    gen.add_argument("--scenes", type=int, default=SYNTHETIC_SCENES, help="number of 20 s scenes")
+    gen.add_argument("--scenes", type=int, default=SYNTHETIC_SCENES, help="number of 10 s scenes")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--image-size", type=int, nargs=2, default=(128, 72), metavar=("W", "H"))
     gen.add_argument("--version", default="v1.0-trainval")

@@ -263,11 +263,16 @@ def _parking_exit(sp: Any, layout: Layout, ego: Actor, cruise: float) -> Manoeuv
             or (a.path is shoulder and abs(a.s - ego.s) < 40.0)
         ],
     )
-    s = ego.s - float(rng.uniform(8.0, 20.0))
-    for _ in range(int(rng.integers(2, 5))):  # the flow it waits for
+    # the flow it waits for: short, so that the wait ends within a scene and the keyframes
+    # before the pull-out show the gap arriving
+    s = ego.s - float(rng.uniform(6.0, 15.0))
+    for _ in range(int(rng.integers(1, 3))):
         speed = cruise * float(rng.uniform(0.8, 1.05))
         sp.vehicle("vehicle.car", lane, s, speed, speed)
-        s -= float(rng.uniform(12.0, 45.0))
+        s -= float(rng.uniform(12.0, 30.0))
+    for a in sp.actors[1:]:
+        if a.path is lane:
+            a.events = []  # no lead stopping dead in front of the exit: the flow keeps moving
     ego.path, ego.speed = path, 0.0
     front = ego.size[1] / 2
     zone = (s_out, s_out + PARKING_SHIFT + 5.0)

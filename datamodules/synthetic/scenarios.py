@@ -34,7 +34,7 @@ import numpy as np
 
 from datamodules.spec import STOP_RULE_NAMES, STOP_RULE_RED_LIGHT, STOP_RULE_STOP_SIGN
 from datamodules.synthetic import maneuver_scenarios
-from datamodules.synthetic.agents import PEDESTRIAN, STATIC, VEHICLE, Actor
+from datamodules.synthetic.agents import COMFORT_DECEL, PEDESTRIAN, STATIC, VEHICLE, Actor
 from datamodules.synthetic.maneuver_scenarios import Manoeuvre
 from datamodules.synthetic.placement import Placement
 from datamodules.synthetic.roads import PATH_STEP, Layout, resample
@@ -43,12 +43,13 @@ from datamodules.synthetic.traffic_control import (
     GREEN,
     STOP_SIGN,
     TRAFFIC_LIGHT,
+    SignalPlan,
     StopControl,
     line_crossing,
 )
 
 JUNCTION_P = 0.55  # chance of a route piece being a junction
-FIRST_STRAIGHT = (15.0, 35.0)  # m of straight road before the first piece
+FIRST_STRAIGHT = (25.0, 50.0)  # m of straight road before the first piece: reached in a 10 s scene
 CATALOGUE: dict[str, str] = {
     "signalised_junction": "traffic_signs",
     "stop_sign_junction": "traffic_signs",
@@ -73,6 +74,13 @@ ABILITY_OF_TAG: dict[str, str] = {
 CAMERA_TAGS = (*ABILITY_OF_TAG, "lead_vehicle")  # causes only the cameras show
 RUNNER_P = 0.5
 HIDDEN_PEDESTRIAN_P = 0.45
+# of the scenes whose route meets a traffic light: the ego arrives at red and its green comes
+# this many seconds after its estimated arrival, so the wait ends inside a short scene and the
+# keyframes before the start show the light that decides it
+RED_WAIT_P = 0.6
+RED_WAIT = (1.5, 5.0)  # s
+ARRIVAL_SPEED_SHARE = 0.85  # of the cruise speed: the estimate of the ego's mean approach speed
+RED_WAIT_MIN_DISTANCE = 12.0  # m: a line nearer than this at the start cannot be stopped at
 
 
 def _route_s(ego: Actor, xy: np.ndarray) -> float:
@@ -87,6 +95,37 @@ def _ahead(ego: Actor, controls: list[StopControl], reach: float) -> list[StopCo
         if s is not None and ego.s < s < ego.s + reach:
             out.append(c)
     return out
+
+
+def stage_red_wait(
+    controls: list[StopControl],
+    ego: Actor,
+    cruise: float,
+    duration: float,
+    rng: np.random.Generator,
+) -> None:
+    """With ``RED_WAIT_P``, re-time the first traffic light on the ego's route, if the ego
+    reaches it in ``duration`` with time to stop, so that the ego arrives at red and gets green
+    ``RED_WAIT`` seconds later (the route's approach is group 0; every line of that junction
+    shares the plan)."""
+    ahead = [c for c in controls if c.kind == TRAFFIC_LIGHT]
+    crossings = [(line_crossing(ego.path, c), c) for c in ahead]  # type: ignore[arg-type]
+    crossings = [(s, c) for s, c in crossings if s is not None and s > ego.s]
+    if not crossings or rng.random() >= RED_WAIT_P:
+        return
+    s_line, first = min(crossings, key=lambda sc: sc[0])
+    speed = ARRIVAL_SPEED_SHARE * cruise
+    # at that speed until it must brake, then a comfortable stop: half the speed over that time
+    arrival = (s_line - ego.s) / speed + speed / (2 * COMFORT_DECEL)
+    if s_line - ego.s < RED_WAIT_MIN_DISTANCE or arrival + RED_WAIT[0] > duration:
+        return
+    plan = first.plan
+    assert plan is not None
+    green_at = arrival + float(rng.uniform(*RED_WAIT))
+    staged = SignalPlan(plan.green, float(-green_at % plan.cycle))
+    for c in controls:
+        if c.junction == first.junction:
+            c.plan = staged
 
 
 def place(

@@ -128,7 +128,7 @@ def junction_controls(layout: Layout, rng: np.random.Generator) -> list[StopCont
             continue
         plan = None
         if piece.control == "light":
-            green = (float(rng.uniform(7.0, 13.0)), float(rng.uniform(5.0, 9.0)))
+            green = (float(rng.uniform(6.0, 10.0)), float(rng.uniform(4.0, 7.0)))
             plan = SignalPlan(green, 0.0)
             plan = SignalPlan(green, float(rng.uniform(0.0, plan.cycle)))
         arms = [(np.pi, "entry", piece.crossing_before)]

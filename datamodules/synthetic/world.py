@@ -136,6 +136,7 @@ def build_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_SCEN
         rank=0.0,
     )
     sp.actors.append(ego)
+    scenarios.stage_red_wait(controls, ego, cruise, duration, rng)
     populate(sp, layout, ego, cruise, duration)
     scene = Placement(sp, layout, controls, ego, cruise)
     placed, manoeuvres = scenarios.place(scene, duration, planned)

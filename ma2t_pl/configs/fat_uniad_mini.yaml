@@ -5,7 +5,7 @@ seed_everything: 0
 trainer:
   accelerator: auto
   devices: 1
-  max_epochs: 3
+  max_epochs: 1
   precision: 32-true
   log_every_n_steps: 25
   gradient_clip_val: 5.0

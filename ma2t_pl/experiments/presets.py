@@ -3,7 +3,7 @@
 ``tiny`` exists for the smoke test: a generated 3-scene dataroot of 8 samples each (so the val
 scene has samples with a 3 s future), tiny models, two batches per epoch. ``small`` is the
 UniAD-mini main table in about an hour on 2 CPU cores: default data, fine-tunes on a part of
-each epoch, validation and evaluation on every third sample of each val scene (all scenes and
+each epoch, validation and evaluation on every fifth sample of each val scene (all scenes and
 their scenarios, not the first batches' one scene) with one restart. ``paper`` is the paper's
 protocol at our scale: both models, three seeds, whole epochs, the whole val split, five
 restarts.
@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Any
+
+from datamodules.spec import SYNTHETIC_VAL_SCENES
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,7 @@ class Preset:
     finetune: Schedule
     quick_vanilla: Schedule
     quick_finetune: Schedule
-    val_scenes: int = 8
+    val_scenes: int = SYNTHETIC_VAL_SCENES
     val_stride: int = 1  # every k-th sample of each val scene, in validation and evaluation
     batch_size: int = 4
     num_workers: int = 2
@@ -108,11 +110,11 @@ PRESETS: dict[str, Preset] = {
         name="small",
         models=("uniad_mini",),
         seeds=(0,),
-        vanilla=Schedule(10),
+        vanilla=Schedule(4),
         finetune=Schedule(3, 60),
         quick_vanilla=Schedule(5, 100),
         quick_finetune=Schedule(1, 80),
-        val_stride=3,  # 107 samples spread over all 8 val scenes and their scenarios
+        val_stride=5,  # 160 samples spread over all 40 val scenes and their scenarios
         train_val_batches=1.0,
         eval_batches=1.0,
         attack_restarts=1,
@@ -124,8 +126,8 @@ PRESETS: dict[str, Preset] = {
         name="paper",
         models=("uniad_mini", "vad_mini"),
         seeds=(0, 1, 2),
-        vanilla=Schedule(10),
-        finetune=Schedule(3),
+        vanilla=Schedule(4),
+        finetune=Schedule(1),
         quick_vanilla=Schedule(10),
         quick_finetune=Schedule(3),
         dwaa_interval=100,

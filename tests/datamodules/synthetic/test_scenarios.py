@@ -23,7 +23,8 @@ from datamodules.synthetic.traffic_control import GREEN, RED, STOP_SIGN, YELLOW,
 from datamodules.synthetic.world import SIM_HZ, build_scene
 from tests.untouched import untouched
 
-STEPS = 230  # a 40-sample scene plus the 3 s its last keyframe's label looks ahead
+# 23 s, longer than a default scene: the expert meets its first lights and drives on from them
+STEPS = 230
 
 
 def _rule_breaks(sim: Simulation, steps: int) -> tuple[list[str], int]:
