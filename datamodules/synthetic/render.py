@@ -99,47 +99,51 @@ class Renderer:
             self.skies.append(
                 (lighting.sky_horizon * (1 - up) + lighting.sky_top * up).astype(np.float32)
             )
+        self.frustums = [_frustum_normals(cam) for cam in self.rig]
+        # per camera: the ground rays of the last camera height seen (see _ground_rays)
+        self._ground_cache: list[_GroundRays | None] = [None] * len(self.rig)
 
     def render(self, frame: Frame) -> dict[str, np.ndarray]:
         """The six camera images of ``frame`` (uint8 RGB, ``CAMERA_NAMES`` keys)."""
         rot = yaw_matrix(frame.ego_yaw)
         ego_t = np.asarray(frame.ego_translation, dtype=np.float64)
-        boxes = [
-            _Box(a.center, a.size, a.yaw, agent_paint(a, body_colour(a))) for a in frame.agents
-        ]
-        boxes += [_Box(p.center, p.size, p.yaw, prop_paint(p)) for p in frame.props]
+        boxes = _FrameBoxes(frame)
         images = {}
-        for cam, (d_ego, t_cam, r_cam), sky in zip(self.rig, self.rays, self.skies, strict=True):
+        for i, (cam, (d_ego, t_cam, r_cam)) in enumerate(zip(self.rig, self.rays, strict=True)):
             origin = ego_t + rot @ t_cam
             dirs = d_ego @ rot.T
-            img, zbuf = self._ground(origin, dirs, sky)
+            img, zbuf = self._ground(i, origin, dirs)
             world_to_cam = rot @ r_cam  # row vectors: p_cam = (p - origin) @ world_to_cam
-            for box in boxes:
-                self._draw_box(box, cam, (origin, world_to_cam), dirs, img, zbuf)
-            k = self.ss
-            img = img.reshape(self.height, k, self.width, k, 3).mean(axis=(1, 3))
+            for j in boxes.in_view(origin, world_to_cam, self.frustums[i]):
+                self._draw_box(boxes.box(j), cam, (origin, world_to_cam), dirs, img, zbuf)
+            img = _downsample(img, self.ss)
             images[cam.channel] = np.clip(img * self.lighting.exposure + 0.5, 0, 255).astype(
                 np.uint8
             )
         return images
 
+    def _ground_rays(self, camera: int, height: float) -> _GroundRays:
+        """Camera ``camera``'s ground rays at origin height ``height``, computed once: where a ray
+        meets the ground depends on its elevation and the height only, which the ego's yaw and
+        position do not change."""
+        cached = self._ground_cache[camera]
+        if cached is None or cached.height != height:
+            cached = _GroundRays.of(self.rays[camera][0], height, self.lighting)
+            self._ground_cache[camera] = cached
+        return cached
+
     def _ground(
-        self, origin: np.ndarray, dirs: np.ndarray, sky: np.ndarray
+        self, camera: int, origin: np.ndarray, dirs: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Sky and textured ground colours, and the ground depth as the initial z-buffer."""
         lt = self.lighting
-        dz = dirs[..., 2]
-        ground = dz < -1e-6
-        t = np.where(ground, -origin[2] / np.where(ground, dz, -1.0), np.inf)
-        near = t < MAX_GROUND_DISTANCE
-        img = sky.copy()
-        tn = t[near]
-        hit = origin[:2] + tn[:, None] * dirs[near][:, :2]
+        rays = self._ground_rays(camera, float(origin[2]))
+        img = self.skies[camera].copy()
+        hit = origin[:2] + rays.t[:, None] * dirs.reshape(-1, 3)[rays.index, :2]
         colour = self.texture.lookup(hit[:, 0], hit[:, 1])
         shade = lt.ambient + (1 - lt.ambient) * max(lt.sun[2], 0.0)
-        haze = (1 - np.exp(-tn / 180.0))[:, None]
-        img[near] = colour * shade * (1 - haze) + lt.sky_horizon * haze
-        return img, np.where(near, t, np.inf)
+        img.reshape(-1, 3)[rays.index] = colour * shade * rays.clear + rays.haze_colour
+        return img, rays.depth.copy()
 
     def _draw_box(self, box: _Box, cam: SensorCalibration, pose, dirs, img, zbuf) -> None:
         origin, world_to_cam = pose
@@ -186,6 +190,95 @@ class Renderer:
         sub_z[idx] = t_near[idx]
         img[r0:r1, c0:c1] = sub_img.reshape(r1 - r0, c1 - c0, 3)
         zbuf[r0:r1, c0:c1] = sub_z.reshape(r1 - r0, c1 - c0)
+
+
+def _downsample(img: np.ndarray, k: int) -> np.ndarray:
+    """The mean of each ``k`` x ``k`` block of supersamples, summed in the order
+    ``ndarray.mean`` sums them so that the pixels are the same, without its strided reduction."""
+    total = img[0::k, 0::k].copy()
+    for i in range(k):
+        for j in range(k):
+            if i or j:
+                total += img[i::k, j::k]
+    return total / (k * k)
+
+
+def _frustum_normals(cam: SensorCalibration) -> np.ndarray:
+    """Inward unit normals [4, 3] (camera frame) of the planes through the camera centre that
+    bound its rays, one pixel outside the image on each side."""
+    fx, fy = cam.intrinsic[0, 0], cam.intrinsic[1, 1]
+    cx, cy = cam.intrinsic[0, 2], cam.intrinsic[1, 2]
+    u0, u1, v0, v1 = -1.0, cam.width, -1.0, cam.height
+    normals = np.array(
+        [[fx, 0.0, cx - u0], [-fx, 0.0, u1 - cx], [0.0, fy, cy - v0], [0.0, -fy, v1 - cy]]
+    )
+    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class _GroundRays:
+    """The supersamples of one camera whose rays meet the ground within
+    ``MAX_GROUND_DISTANCE``, for a camera origin at ``height``: flat pixel ``index``, ray
+    parameter ``t`` at the hit, the haze's ``clear`` share [n, 1] and ``haze_colour`` [n, 3], and
+    the ground ``depth`` of every supersample (inf elsewhere)."""
+
+    height: float
+    index: np.ndarray
+    t: np.ndarray
+    clear: np.ndarray
+    haze_colour: np.ndarray
+    depth: np.ndarray
+
+    @classmethod
+    def of(cls, d_ego: np.ndarray, height: float, lighting: Lighting) -> _GroundRays:
+        # a yaw leaves a ray's z component as it is, so ego-frame directions give the world t
+        dz = d_ego[..., 2]
+        ground = dz < -1e-6
+        t = np.where(ground, -height / np.where(ground, dz, -1.0), np.inf)
+        near = t < MAX_GROUND_DISTANCE
+        tn = t[near]
+        haze = (1 - np.exp(-tn / 180.0))[:, None]
+        return cls(
+            height,
+            np.flatnonzero(near),
+            tn,
+            1 - haze,
+            lighting.sky_horizon * haze,
+            np.where(near, t, np.inf),
+        )
+
+
+class _FrameBoxes:
+    """The agents' and props' boxes of one frame: their bounding spheres for culling, and each
+    :class:`_Box` (with its paint) made on first use, so boxes no camera sees cost little."""
+
+    def __init__(self, frame: Frame) -> None:
+        self.objects = [*frame.agents, *frame.props]
+        self.n_agents = len(frame.agents)
+        self.centres = np.array([o.center for o in self.objects], dtype=np.float64).reshape(-1, 3)
+        sizes = np.array([o.size for o in self.objects], dtype=np.float64).reshape(-1, 3)
+        # enlarged a little so that rounding never culls a box that reaches into the view
+        self.radii = np.linalg.norm(sizes / 2, axis=1) * (1 + 1e-9) + 1e-6
+        self._boxes: list[_Box | None] = [None] * len(self.objects)
+
+    def in_view(
+        self, origin: np.ndarray, world_to_cam: np.ndarray, normals: np.ndarray
+    ) -> np.ndarray:
+        """Indices, in drawing order, of the boxes whose sphere reaches in front of the camera
+        and inside all four planes of its view: the others cannot meet any of its rays."""
+        centre_cam = (self.centres - origin) @ world_to_cam
+        inside = (centre_cam @ normals.T > -self.radii[:, None]).all(axis=1)
+        return np.flatnonzero(inside & (centre_cam[:, 2] > -self.radii))
+
+    def box(self, i: int) -> _Box:
+        if self._boxes[i] is None:
+            o = self.objects[i]
+            if i < self.n_agents:
+                paint = agent_paint(o, body_colour(o))
+            else:
+                paint = prop_paint(o)
+            self._boxes[i] = _Box(o.center, o.size, o.yaw, paint)
+        return self._boxes[i]
 
 
 def _clip_to_front(pts: np.ndarray, near: float) -> np.ndarray:
