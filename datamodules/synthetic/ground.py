@@ -91,8 +91,10 @@ def ground_texture(
         draw_side.line([*px(poly), px(poly)[0]], fill=255, width=width(6.0), joint="curve")
     road_u8 = np.asarray(road)
     road_a = road_u8 > 0
-    inner = minimum_filter(road_u8, size=2 * width(0.3) + 1) > 0
-    inner2 = minimum_filter(road_u8, size=2 * width(0.5) + 1) > 0
+    # the road eroded by 0.3 m and by 0.5 m (the second erosion continues the first)
+    eroded = minimum_filter(road_u8, size=2 * width(0.3) + 1)
+    inner = eroded > 0
+    inner2 = minimum_filter(eroded, size=2 * (width(0.5) - width(0.3)) + 1) > 0
     marks = Image.new("L", size, 0)  # 1 = white, 2 = yellow
     draw_marks = ImageDraw.Draw(marks)
     for line in geometry.lane_dividers:
@@ -115,16 +117,22 @@ def ground_texture(
             draw_marks.polygon(px(stripe), fill=1)
 
     h, w = size[1], size[0]
-    noise = rng.standard_normal(size=(h, w, 1), dtype=np.float32)
+    noise = rng.standard_normal(size=(h, w), dtype=np.float32)
     coarse = rng.normal(0.0, 5.0, size=(h // 40 + 2, w // 40 + 2)).astype(np.float32)
     patches = np.asarray(Image.fromarray(coarse).resize((w + 80, h + 80), Image.BILINEAR))
-    patches = patches[40 : 40 + h, 40 : 40 + w, None]  # smooth stains, a few metres across
-    rgb = GRASS + 10.0 * noise + 2.0 * patches
-    side_a = (np.asarray(side) > 0) & ~road_a
-    rgb[side_a] = SIDEWALK + 4.0 * noise[side_a]
-    rgb[road_a] = (ASPHALT + 4.0 * noise + patches)[road_a]
+    patches = patches[40 : 40 + h, 40 : 40 + w]  # smooth stains, a few metres across
+    # one colour channel at a time: broadcasting over a last axis of 3 is slow in numpy
+    rgb = np.empty((h, w, 3), dtype=np.float32)
+    grain, stain = 10.0 * noise, 2.0 * patches
+    for c in range(3):
+        np.add(GRASS[c] + grain, stain, out=rgb[..., c])
+    texels, noise, patches = rgb.reshape(-1, 3), noise.reshape(-1, 1), patches.reshape(-1, 1)
+    side_a = np.flatnonzero((np.asarray(side) > 0) & ~road_a)
+    texels[side_a] = SIDEWALK + 4.0 * noise[side_a]
+    road_i = np.flatnonzero(road_a)
+    texels[road_i] = ASPHALT + 4.0 * noise[road_i] + patches[road_i]
     rgb[inner & ~inner2] = WHITE
     m = np.asarray(marks)
     rgb[(m == 1) & road_a] = WHITE
     rgb[(m == 2) & road_a] = YELLOW
-    return GroundTexture(np.clip(rgb, 0, 255), float(x0), float(y0), resolution)
+    return GroundTexture(np.clip(rgb, 0, 255, out=rgb), float(x0), float(y0), resolution)
