@@ -40,8 +40,9 @@ class GroundTexture:
         row = np.floor((y - self.y0) / self.resolution).astype(np.int64)
         h, w = self.rgb.shape[:2]
         inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-        out = np.broadcast_to(GRASS, (*x.shape, 3)).copy()
-        out[inside] = self.rgb[row[inside], col[inside]]
+        # one gather of whole texels; points off the raster see grass
+        out = self.rgb.reshape(-1, 3)[np.where(inside, row * w + col, 0)]
+        out[~inside] = GRASS
         return out
 
 

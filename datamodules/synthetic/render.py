@@ -25,6 +25,7 @@ from datamodules.synthetic.scene_types import Frame, MapGeometry, SceneLog
 MAX_GROUND_DISTANCE = 250.0
 NEAR_PLANE = 0.05
 # the 12 edges of a box, as index pairs into corners ordered by (sx, sy, sz) in {-1, 1}^3
+_CORNER_SIGNS = np.array([(sx, sy, sz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
 _EDGES = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
 
 
@@ -102,12 +103,13 @@ class Renderer:
         self.frustums = [_frustum_normals(cam) for cam in self.rig]
         # per camera: the ground rays of the last camera height seen (see _ground_rays)
         self._ground_cache: list[_GroundRays | None] = [None] * len(self.rig)
+        self._bodies: dict[tuple[str, str], np.ndarray] = {}  # (instance, class) -> colour
 
     def render(self, frame: Frame) -> dict[str, np.ndarray]:
         """The six camera images of ``frame`` (uint8 RGB, ``CAMERA_NAMES`` keys)."""
         rot = yaw_matrix(frame.ego_yaw)
         ego_t = np.asarray(frame.ego_translation, dtype=np.float64)
-        boxes = _FrameBoxes(frame)
+        boxes = _FrameBoxes(frame, self._bodies)
         images = {}
         for i, (cam, (d_ego, t_cam, r_cam)) in enumerate(zip(self.rig, self.rays, strict=True)):
             origin = ego_t + rot @ t_cam
@@ -139,8 +141,9 @@ class Renderer:
         lt = self.lighting
         rays = self._ground_rays(camera, float(origin[2]))
         img = self.skies[camera].copy()
-        hit = origin[:2] + rays.t[:, None] * dirs.reshape(-1, 3)[rays.index, :2]
-        colour = self.texture.lookup(hit[:, 0], hit[:, 1])
+        d = dirs.reshape(-1, 3)[rays.index]
+        x, y = origin[0] + rays.t * d[:, 0], origin[1] + rays.t * d[:, 1]
+        colour = self.texture.lookup(x, y)
         shade = lt.ambient + (1 - lt.ambient) * max(lt.sun[2], 0.0)
         img.reshape(-1, 3)[rays.index] = colour * shade * rays.clear + rays.haze_colour
         return img, rays.depth.copy()
@@ -165,31 +168,35 @@ class Renderer:
             return
         d = dirs[r0:r1, c0:c1].reshape(-1, 3) @ box.rotation  # box frame
         o = (origin - box.centre) @ box.rotation
-        inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
-        t1, t2 = (-box.half - o) * inv, (box.half - o) * inv
+        # one row per box axis: numpy broadcasts a trailing axis of 3 slowly
+        d_rows = np.ascontiguousarray(d.T)
+        inv = 1.0 / np.where(np.abs(d_rows) < 1e-12, 1e-12, d_rows)
+        t1, t2 = (-box.half - o)[:, None] * inv, (box.half - o)[:, None] * inv
         t_lo, t_hi = np.minimum(t1, t2), np.maximum(t1, t2)
-        t_near = np.maximum(np.maximum(t_lo[:, 0], t_lo[:, 1]), t_lo[:, 2])
-        t_far = np.minimum(np.minimum(t_hi[:, 0], t_hi[:, 1]), t_hi[:, 2])
-        sub_z = zbuf[r0:r1, c0:c1].reshape(-1)
-        hit = (t_near <= t_far) & (t_near > 0) & (t_near < sub_z)
+        t_near = np.maximum(np.maximum(t_lo[0], t_lo[1]), t_lo[2])
+        t_far = np.minimum(np.minimum(t_hi[0], t_hi[1]), t_hi[2])
+        width = c1 - c0
+        rows, cols = np.divmod(np.arange(len(t_near)), width)
+        pixel = (rows + r0) * ws + (cols + c0)  # flat supersample index
+        depth = zbuf.reshape(-1)
+        hit = (t_near <= t_far) & (t_near > 0) & (t_near < depth[pixel])
         if not hit.any():
             return
         idx = np.flatnonzero(hit)
-        axis = t_lo[idx].argmax(axis=1)
+        axis = t_lo[:, idx].argmax(axis=0)
         normal_local = np.zeros((len(idx), 3))
         normal_local[np.arange(len(idx)), axis] = -np.sign(d[idx, axis])
-        local = o + t_near[idx, None] * d[idx]
-        local[:, 2] += box.half[2]
-        albedo, emissive = box.paint(local, axis, normal_local)
+        t_hit = t_near[idx]
+        local = o[:, None] + t_hit * d_rows[:, idx]
+        local[2] += box.half[2]
+        albedo, emissive = box.paint(local.T, axis, normal_local)
         lt = self.lighting
         diffuse = np.clip((normal_local @ box.rotation.T) @ lt.sun, 0.0, 1.0)
-        shade = (lt.ambient + (1 - lt.ambient) * diffuse)[:, None]
-        colour = np.where(emissive[:, None], albedo, albedo * shade)
-        sub_img = img[r0:r1, c0:c1].reshape(-1, 3)
-        sub_img[idx] = colour
-        sub_z[idx] = t_near[idx]
-        img[r0:r1, c0:c1] = sub_img.reshape(r1 - r0, c1 - c0, 3)
-        zbuf[r0:r1, c0:c1] = sub_z.reshape(r1 - r0, c1 - c0)
+        shade = lt.ambient + (1 - lt.ambient) * diffuse
+        albedo = np.ascontiguousarray(albedo.T)
+        colour = np.where(emissive, albedo, albedo * shade)
+        img.reshape(-1, 3)[pixel[idx]] = colour.T
+        depth[pixel[idx]] = t_hit
 
 
 def _downsample(img: np.ndarray, k: int) -> np.ndarray:
@@ -219,7 +226,7 @@ def _frustum_normals(cam: SensorCalibration) -> np.ndarray:
 class _GroundRays:
     """The supersamples of one camera whose rays meet the ground within
     ``MAX_GROUND_DISTANCE``, for a camera origin at ``height``: flat pixel ``index``, ray
-    parameter ``t`` at the hit, the haze's ``clear`` share [n, 1] and ``haze_colour`` [n, 3], and
+    parameter ``t`` at the hit, the haze's ``clear`` share [n, 3] and ``haze_colour`` [n, 3], and
     the ground ``depth`` of every supersample (inf elsewhere)."""
 
     height: float
@@ -238,11 +245,12 @@ class _GroundRays:
         near = t < MAX_GROUND_DISTANCE
         tn = t[near]
         haze = (1 - np.exp(-tn / 180.0))[:, None]
+        # stored [n, 3]: numpy broadcasts a trailing axis of 1 or 3 slowly
         return cls(
             height,
             np.flatnonzero(near),
             tn,
-            1 - haze,
+            np.repeat(1 - haze, 3, axis=1),
             lighting.sky_horizon * haze,
             np.where(near, t, np.inf),
         )
@@ -252,7 +260,8 @@ class _FrameBoxes:
     """The agents' and props' boxes of one frame: their bounding spheres for culling, and each
     :class:`_Box` (with its paint) made on first use, so boxes no camera sees cost little."""
 
-    def __init__(self, frame: Frame) -> None:
+    def __init__(self, frame: Frame, bodies: dict[tuple[str, str], np.ndarray]) -> None:
+        self.bodies = bodies  # body colours by (instance, class), kept across frames
         self.objects = [*frame.agents, *frame.props]
         self.n_agents = len(frame.agents)
         self.centres = np.array([o.center for o in self.objects], dtype=np.float64).reshape(-1, 3)
@@ -274,7 +283,10 @@ class _FrameBoxes:
         if self._boxes[i] is None:
             o = self.objects[i]
             if i < self.n_agents:
-                paint = agent_paint(o, body_colour(o))
+                key = (o.instance_id, o.category)
+                if key not in self.bodies:
+                    self.bodies[key] = body_colour(o)
+                paint = agent_paint(o, self.bodies[key])
             else:
                 paint = prop_paint(o)
             self._boxes[i] = _Box(o.center, o.size, o.yaw, paint)
@@ -284,7 +296,10 @@ class _FrameBoxes:
 def _clip_to_front(pts: np.ndarray, near: float) -> np.ndarray:
     """Corners in front of the near plane plus the points where box edges cross it: their
     projections bound the visible part of the box."""
-    front = pts[pts[:, 2] > near]
+    in_front = pts[:, 2] > near
+    if in_front.all():
+        return pts  # no edge crosses the plane
+    front = pts[in_front]
     a, b = pts[_EDGES[:, 0]], pts[_EDGES[:, 1]]
     crosses = (a[:, 2] > near) != (b[:, 2] > near)
     f = (near - a[crosses, 2]) / (b[crosses, 2] - a[crosses, 2])
@@ -309,8 +324,7 @@ class _Box:
         self.centre = np.asarray(centre, dtype=np.float64)
         self.rotation = yaw_matrix(yaw)
         self.half = np.array([length / 2, w / 2, h / 2])
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-        self.corners = self.centre + (signs * self.half) @ self.rotation.T
+        self.corners = self.centre + (_CORNER_SIGNS * self.half) @ self.rotation.T
         self.radius = float(np.linalg.norm(self.half))
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -9,10 +10,18 @@ import numpy as np
 import pytest
 
 from datamodules.rotations import quaternion_to_matrix
+from datamodules.spec import CAMERA_NAMES
 from datamodules.synthetic.ground import ground_texture
 from datamodules.synthetic.nuscenes_writer import write_dataroot
-from datamodules.synthetic.render import Renderer
-from datamodules.synthetic.scene_types import AgentState, Frame, MapGeometry, SceneLog
+from datamodules.synthetic.render import Renderer, _downsample, random_lighting
+from datamodules.synthetic.scene_types import (
+    AgentState,
+    Frame,
+    MapGeometry,
+    Prop,
+    SceneLog,
+    StopLineGeometry,
+)
 
 SIZE = (128, 72)
 
@@ -122,3 +131,71 @@ def test_sky_above_and_ground_below_the_horizon() -> None:
     assert bottom[1] > bottom[2]  # grass
     # the horizon of a level camera at 1.51 m is just below the principal point (row 36)
     assert abs(np.abs(np.diff(img.mean(axis=(1, 2)))).argmax() - 35.5) < 3
+
+
+def _street() -> tuple[MapGeometry, list[Frame]]:
+    """A hand-made street: a road with markings, a zebra and a stop line, boxes of every paint
+    (one lit brake lamp, signals, a sign), one box occluding another, one across the near plane
+    of CAM_BACK, one beyond the frame edge of CAM_FRONT, one out of every view; the second frame
+    lifts the ego (another camera height) and turns it."""
+    road = np.array([[-60.0, -7.0], [90.0, -7.0], [90.0, 7.0], [-60.0, 7.0]])
+    zebra = np.array([[30.0, -7.0], [34.0, -7.0], [34.0, 7.0], [30.0, 7.0]])
+    geometry = MapGeometry(
+        drivable_polygons=[road],
+        lane_dividers=[np.array([[-60.0, 0.0], [90.0, 0.0]])],
+        road_dividers=[np.array([[-60.0, 3.5], [90.0, 3.5]])],
+        ped_crossings=[zebra],
+        stop_lines=[StopLineGeometry("s", np.array([[28.0, -7.0], [28.0, 0.0]]), "STOP_SIGN")],
+    )
+    agents = [
+        _agent("car", "vehicle.car", (1.95, 4.62, 1.73), (12.0, -1.8), 0.05),
+        _agent("bus", "vehicle.bus.rigid", (2.95, 11.2, 3.5), (26.0, -1.5), 0.0),
+        _agent("ped", "human.pedestrian.adult", (0.7, 0.7, 1.8), (32.0, 4.0), 1.2),
+        _agent("bike", "vehicle.bicycle", (0.6, 1.8, 1.5), (-9.0, 2.0), 3.0),
+        _agent("cone", "movable_object.trafficcone", (0.4, 0.4, 0.8), (6.0, 6.5), 0.0),
+        _agent("barrier", "movable_object.barrier", (2.5, 0.6, 1.0), (4.0, -6.5), 1.57),
+        _agent("edge", "vehicle.truck", (2.5, 6.9, 2.8), (15.0, 13.0), 0.4),
+        _agent("tail", "vehicle.car", (1.9, 4.5, 1.6), (-1.5, -1.6), 0.0),
+        _agent("far", "vehicle.car", (1.9, 4.5, 1.6), (0.0, 300.0), 0.0),
+    ]
+    agents[0].brake_lights = True
+    props = [
+        Prop("pole", (28.5, -7.5, 2.5), (0.2, 0.2, 5.0), np.pi),
+        Prop("signal_head", (28.5, -5.0, 5.2), (0.4, 0.3, 1.0), np.pi, "red"),
+        Prop("stop_sign", (27.5, -8.0, 2.2), (0.75, 0.05, 0.75), np.pi),
+    ]
+    return geometry, [
+        Frame(0, (0.0, 0.0, 0.0), 0.0, agents, props=props),
+        Frame(500_000, (1.0, 0.5, 0.3), 0.3, agents, props=props),
+    ]
+
+
+# sha256 of the street's two frames (six cameras each, in CAMERA_NAMES order) as the renderer
+# drew them before its culling and per-camera ground tables (commit 41f91c0): the faster
+# renderer draws every pixel the same
+STREET_DIGESTS = {
+    2: "7f81a800acb2737a9bd10543e7401e172e4c8354a13815be91fc1719340107e6",
+    3: "7c9ca0c43a1ff9b8056144d6722e1b9377b2374911da8f7c9ade34514c9d5228",
+}
+
+
+@pytest.mark.parametrize("supersample", [2, 3])
+def test_the_street_renders_as_the_reference_renderer_drew_it(supersample: int) -> None:
+    geometry, frames = _street()
+    rng = np.random.default_rng(7)
+    texture = ground_texture(geometry, rng)
+    renderer = Renderer((64, 36), texture, random_lighting(rng), supersample=supersample)
+    digest = hashlib.sha256()
+    for frame in frames:
+        images = renderer.render(frame)
+        for name in CAMERA_NAMES:
+            digest.update(images[name].tobytes())
+    assert digest.hexdigest() == STREET_DIGESTS[supersample]
+
+
+def test_downsample_equals_the_mean_of_each_block() -> None:
+    rng = np.random.default_rng(0)
+    for k in (1, 2, 3):
+        img = (rng.random((36 * k, 64 * k, 3)) * 255).astype(np.float32)
+        expected = img.reshape(36, k, 64, k, 3).mean(axis=(1, 3))
+        np.testing.assert_array_equal(_downsample(img, k), expected)
