@@ -4,6 +4,8 @@ Every pixel's ray (from the rig's intrinsics and extrinsics) is intersected with
 plane ``z = 0``, where a raster of the scene's map supplies the colour (asphalt, lane markings,
 zebra crossings, sidewalk, grass), and with every annotated box by the slab method, so depth and
 occlusion are exact and an object's image position and size follow from its box and the camera.
+Boxes whose bounding sphere lies outside a camera's view are skipped for that camera, and
+where a ray meets the ground is computed once per camera, as it depends on its elevation only.
 Rays that hit nothing see the sky. Pixels are supersampled and averaged to soften edges. The
 ground texture is :mod:`~datamodules.synthetic.ground`'s, the boxes' surfaces
 :mod:`~datamodules.synthetic.paint`'s.
