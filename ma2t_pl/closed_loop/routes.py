@@ -120,8 +120,8 @@ DEFAULT_ROUTES: tuple[RouteSpec, ...] = (
 
 # two short routes for the tests and a first try of a policy (8 s: not a benchmark)
 SMOKE_ROUTES: tuple[RouteSpec, ...] = (
-    _route(26, 8, seed=1001),  # 87 m of free driving
-    _route(45, 8, TS, seed=1001),  # 54 m, through a signalised junction 35 m after its start
+    _route(26, 8, seed=1001),  # 88 m of free driving
+    _route(75, 8, TS, seed=1001),  # 69 m, through a signalised junction 52 m after its start
 )
 
 ROUTE_SETS: dict[str, tuple[RouteSpec, ...]] = {"default": DEFAULT_ROUTES, "smoke": SMOKE_ROUTES}

@@ -201,8 +201,8 @@ def run_rows(tiny, tmp_path: Path, workers: int, routes: str, *attacks: str) -> 
 def test_attacked_rows_are_the_same_json_in_one_and_in_two_workers(tiny, tmp_path: Path):
     uap = random_uap(tmp_path / "uap_linf.pt")
     attacks = (f"uap:{uap}", "pgd_linf:steps=1")
-    one = run_rows(tiny, tmp_path, 1, "10010045", *attacks)
-    run_rows(tiny, tmp_path, 2, "10010045", *attacks)
+    one = run_rows(tiny, tmp_path, 1, "10010075", *attacks)
+    run_rows(tiny, tmp_path, 2, "10010075", *attacks)
     text = (tmp_path / "1" / "results.json").read_text()
     assert text == (tmp_path / "2" / "results.json").read_text()
     assert list(one["rows"]) == ["tiny + UAP linf 8/255", "tiny + PGD-linf 8/255"]

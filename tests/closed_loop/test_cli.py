@@ -30,7 +30,7 @@ def test_the_cli_runs_the_expert_and_cv_and_writes_the_same_json_twice(tmp_path:
     first = (tmp_path / "a" / "results.json").read_text()
     assert first == (tmp_path / "b" / "results.json").read_text()
     saved = json.loads(first)
-    assert [r["route_id"] for r in saved["routes"]] == ["10010026", "10010045"]
+    assert [r["route_id"] for r in saved["routes"]] == ["10010026", "10010075"]
     assert "wall_s" in json.loads((tmp_path / "a" / "timing.json").read_text())
     rows = results_from_json((tmp_path / "a" / "rows" / "cv.json").read_text())
     assert [r.to_dict() for r in rows] == saved["rows"]["cv"]["results"]

@@ -27,7 +27,7 @@ from ma2t_pl.closed_loop.scoring import PENALTIES, InfractionKind, route_score
 from ma2t_pl.closed_loop.sensing import LIDAR_AHEAD
 from ma2t_pl.closed_loop.simulator import ClosedLoop
 
-RED_ROUTE = SMOKE_ROUTES[1]  # crosses a signalised junction's stop line 35 m after its start
+RED_ROUTE = SMOKE_ROUTES[1]  # crosses a signalised junction's stop line 52 m after its start
 
 
 class LanePolicy(Policy):
