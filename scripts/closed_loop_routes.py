@@ -1,13 +1,14 @@
 """Pick the closed loop's default routes from the world's scenes and print them as Python.
 
-The rule, so that the set is reproducible and blind to how any policy drives: scene ``index =
-0, 1, 2, ...`` of world seed ``--seed`` (1000; the training data is seed 0) with duration
+The rule, so that the set is reproducible and blind to how any policy drives: scene ``index = 0, 1,
+2, ...`` of world seed ``--seed`` (1000; the training data is seed 0) with duration
 ``DURATIONS[index % 5]`` (20, 25, 30, 35 or 40 s) becomes a route
-(:func:`ma2t_pl.closed_loop.route_setup.build_route`) unless the world's expert drives less than
-``MIN_ROUTE_M`` in it; routes are taken in index order until there are ``--routes`` (40) of
-them with at least ``--per-ability`` (8) for every one of Bench2Drive's five abilities; once
-the count is reached, only routes with a missing ability are added. No policy is run: the
-expert's closed-loop score does not pick routes.
+(:func:`ma2t_pl.closed_loop.route_setup.build_route`) unless
+:func:`~ma2t_pl.closed_loop.route_setup.check_route` refuses it (the world's expert drives less
+than ``MIN_ROUTE_M``, stands at the route's end or starts too close to a stop line); routes are
+taken in index order until there are ``--routes`` (40) of them with at least ``--per-ability`` (8)
+for every one of Bench2Drive's five abilities; once the count is reached, only routes with a
+missing ability are added. No policy is run: the expert's closed-loop score does not pick routes.
 
 ``python scripts/closed_loop_routes.py`` prints the ``DEFAULT_ROUTES`` entries of
 ``ma2t_pl/closed_loop/routes.py`` and a summary.

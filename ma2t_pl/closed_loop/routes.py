@@ -66,56 +66,55 @@ SHORT_NAMES = {
 # fmt: off
 DEFAULT_ROUTES: tuple[RouteSpec, ...] = (
     _route(0, 20, OT),  # 123 m; construction_zone, stop_sign_junction; expert bound by static_obstacle, stop_sign
-    _route(1, 25, EB),  # 114 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle
-    _route(2, 30, EB, TS),  # 112 m; signalised_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light
-    _route(5, 20, EB),  # 120 m; signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
-    _route(12, 30, EB, TS),  # 192 m; signalised_junction, red_light_runner, lead_hard_brake; expert bound by lead_braking, lead_vehicle
-    _route(16, 25, OT, EB),  # 155 m; broken_down_vehicle, signalised_junction; expert bound by green_light, pedestrian, static_obstacle, stop_sign
-    _route(25, 20, OT),  # 54 m; construction_zone, unprotected_left_turn, signalised_junction; expert bound by green_light, lead_vehicle, static_obstacle
-    _route(28, 35, OT),  # 129 m; broken_down_vehicle, signalised_junction, stop_sign_junction; expert bound by static_obstacle, stop_sign
-    _route(30, 20, EB),  # 52 m; unprotected_left_turn, signalised_junction, red_light_runner; expert bound by crossing_vehicle, lead_braking, lead_vehicle
-    _route(33, 35, EB),  # 68 m; unprotected_left_turn, signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, red_light, stop_sign
-    _route(38, 35, EB, TS),  # 92 m; unprotected_left_turn, signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle
-    _route(40, 20, MG),  # 57 m; parking_exit, lead_hard_brake; expert bound by lead_vehicle, merge_gap, stop_sign
-    _route(42, 30, MG, EB, TS),  # 58 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
-    _route(44, 40, OT, TS),  # 201 m; construction_zone, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by static_obstacle, stop_sign
-    _route(54, 40, OT, TS),  # 154 m; broken_down_vehicle, unprotected_left_turn, signalised_junction, red_light_runner; expert bound by green_light, red_light, static_obstacle, yellow_light
-    _route(57, 30, TS),  # 127 m; unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by green_light, stop_sign
-    _route(65, 20, EB),  # 102 m; unprotected_left_turn, signalised_junction; expert bound by lead_vehicle, pedestrian
-    _route(71, 25, OT),  # 141 m; broken_down_vehicle; expert bound by static_obstacle
-    _route(73, 35, TS),  # 30 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by stop_sign, yellow_light
-    _route(75, 20, EB, TS),  # 61 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, pedestrian, red_light
-    _route(78, 35, OT, TS),  # 126 m; broken_down_vehicle, signalised_junction; expert bound by green_light, red_light, static_obstacle, yellow_light
-    _route(79, 40, OT, GW, TS),  # 215 m; broken_down_vehicle, unprotected_left_turn, signalised_junction; expert bound by green_light, lead_vehicle, oncoming_traffic, red_light, static_obstacle, yellow_light
-    _route(89, 40, MG, EB, TS),  # 70 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by green_light, lead_braking, lead_vehicle, merge_gap, pedestrian, red_light, stop_sign, yellow_light
-    _route(91, 25, EB, TS),  # 113 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle
-    _route(92, 30, OT),  # 74 m; construction_zone, signalised_junction, stop_sign_junction; expert bound by red_light, static_obstacle
-    _route(93, 35, OT, TS),  # 231 m; construction_zone, signalised_junction, stop_sign_junction; expert bound by green_light, lead_vehicle, red_light, static_obstacle, stop_sign
-    _route(98, 35, EB, TS),  # 123 m; signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian
-    _route(103, 35, EB, TS),  # 89 m; signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by crossing_vehicle, lead_vehicle, pedestrian, red_light, stop_sign
-    _route(107, 30, EB, TS),  # 100 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light
-    _route(110, 20, EB),  # 39 m; signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle
-    _route(113, 35, EB, GW, TS),  # 134 m; unprotected_left_turn, signalised_junction; expert bound by crossing_vehicle, green_light, oncoming_traffic, pedestrian, red_light, yellow_light
-    _route(114, 40, OT, EB, TS),  # 166 m; broken_down_vehicle, unprotected_left_turn, signalised_junction; expert bound by green_light, pedestrian, red_light, static_obstacle
-    _route(118, 35, OT),  # 113 m; broken_down_vehicle; expert bound by red_light, static_obstacle
-    _route(119, 40, MG, EB),  # 23 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
-    _route(123, 35, EB, TS),  # 127 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian, stop_sign
-    _route(125, 20, EB),  # 53 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian
-    _route(126, 25, OT),  # 134 m; broken_down_vehicle, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by static_obstacle, stop_sign
-    _route(130, 20, EB, GW, TS),  # 30 m; unprotected_left_turn, signalised_junction; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, oncoming_traffic, pedestrian, red_light, yellow_light
-    _route(134, 40, OT, TS),  # 204 m; construction_zone, signalised_junction, stop_sign_junction; expert bound by green_light, red_light, static_obstacle, stop_sign, yellow_light
-    _route(135, 20, OT),  # 75 m; construction_zone, stop_sign_junction; expert bound by static_obstacle, stop_sign
-    _route(173, 35, MG, EB),  # 23 m; parking_exit, unprotected_left_turn, signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
-    _route(176, 25, EB, GW, TS),  # 108 m; unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, green_light, oncoming_traffic, pedestrian, red_light
-    _route(182, 30, EB, GW, TS),  # 30 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, green_light, oncoming_traffic, red_light, stop_sign
-    _route(185, 20, MG, EB),  # 49 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
-    _route(196, 25, EB, GW, TS),  # 63 m; unprotected_left_turn, signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by green_light, oncoming_traffic, red_light, red_light_runner, yellow_light
-    _route(198, 35, GW, TS),  # 65 m; unprotected_left_turn, signalised_junction; expert bound by green_light, oncoming_traffic, red_light, yellow_light
-    _route(201, 25, OT, EB, GW),  # 101 m; construction_zone, unprotected_left_turn, signalised_junction; expert bound by crossing_vehicle, green_light, oncoming_traffic, red_light, static_obstacle
-    _route(211, 25, MG),  # 39 m; parking_exit, signalised_junction, lead_hard_brake; expert bound by lead_vehicle, merge_gap, red_light
-    _route(329, 40, MG, EB, TS),  # 46 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle, merge_gap, stop_sign
+    _route(3, 35, MG, EB),  # 38 m; parking_exit, unprotected_left_turn, signalised_junction; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
+    _route(5, 20),  # 174 m; signalised_junction; expert bound by lead_vehicle
+    _route(7, 30, TS),  # 131 m; signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by green_light, lead_vehicle, red_light, stop_sign, yellow_light
+    _route(8, 35, EB, TS),  # 69 m; unprotected_left_turn, signalised_junction; expert bound by green_light, lead_braking, lead_vehicle, red_light, yellow_light
+    _route(9, 40, EB, GW, TS),  # 101 m; unprotected_left_turn, signalised_junction, stop_sign_junction, red_light_runner, pedestrian_behind_parked; expert bound by green_light, lead_braking, lead_vehicle, oncoming_traffic, pedestrian, red_light, stop_sign, yellow_light
+    _route(10, 20, EB, TS),  # 25 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, red_light, yellow_light
+    _route(12, 30, EB, TS),  # 133 m; signalised_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle
+    _route(18, 35, MG, EB, TS),  # 74 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by green_light, lead_braking, lead_vehicle, merge_gap, pedestrian, red_light, stop_sign, yellow_light
+    _route(21, 25, EB, TS),  # 45 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light, stop_sign
+    _route(22, 30, EB, TS),  # 136 m; signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, green_light, pedestrian, red_light, stop_sign
+    _route(25, 20, OT),  # 77 m; construction_zone, unprotected_left_turn, signalised_junction; expert bound by red_light, static_obstacle
+    _route(30, 20, EB),  # 61 m; unprotected_left_turn, signalised_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, pedestrian
+    _route(31, 25, OT, TS),  # 128 m; construction_zone, signalised_junction, red_light_runner; expert bound by green_light, red_light, static_obstacle
+    _route(33, 35, EB, TS),  # 107 m; unprotected_left_turn, signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle, red_light, stop_sign, yellow_light
+    _route(35, 20, EB, TS),  # 37 m; signalised_junction, stop_sign_junction, pedestrian_behind_parked; expert bound by crossing_vehicle, lead_vehicle, yellow_light
+    _route(39, 40, EB, GW, TS),  # 68 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by green_light, oncoming_traffic, pedestrian, red_light, stop_sign, yellow_light
+    _route(40, 20, MG, EB),  # 65 m; parking_exit; expert bound by crossing_vehicle, lead_vehicle, merge_gap, stop_sign
+    _route(41, 25, EB, TS),  # 123 m; unprotected_left_turn, signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by green_light, lead_braking, lead_vehicle, red_light
+    _route(52, 30, EB, TS),  # 72 m; unprotected_left_turn, signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by green_light, lead_braking, lead_vehicle, red_light, red_light_runner, yellow_light
+    _route(54, 40, OT, EB, TS),  # 190 m; construction_zone, unprotected_left_turn, signalised_junction; expert bound by green_light, pedestrian, red_light, static_obstacle, yellow_light
+    _route(56, 25, EB, TS),  # 78 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light
+    _route(58, 35, EB, TS),  # 146 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, stop_sign
+    _route(61, 25, EB, TS),  # 50 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, pedestrian, stop_sign
+    _route(62, 30, TS),  # 98 m; signalised_junction; expert bound by green_light, red_light, yellow_light
+    _route(64, 40, EB, TS),  # 119 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, red_light, stop_sign, yellow_light
+    _route(70, 20, EB),  # 75 m; signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle, pedestrian
+    _route(71, 25, OT),  # 131 m; construction_zone; expert bound by static_obstacle
+    _route(72, 30, EB, GW, TS),  # 79 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, green_light, lead_braking, lead_vehicle, oncoming_traffic, red_light, stop_sign, yellow_light
+    _route(75, 20, EB),  # 49 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
+    _route(78, 35, OT, EB),  # 36 m; construction_zone, signalised_junction; expert bound by crossing_vehicle, red_light, static_obstacle
+    _route(80, 20, EB, GW, TS),  # 39 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle, oncoming_traffic, pedestrian, red_light
+    _route(82, 30, EB, TS),  # 58 m; unprotected_left_turn, signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by green_light, lead_braking, lead_vehicle, red_light, red_light_runner, stop_sign, yellow_light
+    _route(83, 35, GW, TS),  # 97 m; unprotected_left_turn, signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by green_light, lead_vehicle, oncoming_traffic, red_light, yellow_light
+    _route(84, 40, OT, EB, TS),  # 143 m; broken_down_vehicle, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, green_light, lead_vehicle, pedestrian, red_light, static_obstacle, stop_sign
+    _route(85, 20, EB),  # 72 m; unprotected_left_turn, signalised_junction, stop_sign_junction, pedestrian_behind_parked, lead_hard_brake; expert bound by lead_braking, lead_vehicle
+    _route(91, 25, EB),  # 104 m; signalised_junction, stop_sign_junction, red_light_runner, lead_hard_brake; expert bound by lead_braking, lead_vehicle
+    _route(93, 35, OT, TS),  # 250 m; construction_zone, signalised_junction, stop_sign_junction; expert bound by green_light, red_light, static_obstacle, stop_sign
+    _route(98, 35, EB, TS),  # 110 m; signalised_junction, lead_hard_brake; expert bound by lead_braking, lead_vehicle
+    _route(103, 35, EB, TS),  # 97 m; signalised_junction, stop_sign_junction, lead_hard_brake; expert bound by crossing_vehicle, lead_braking, lead_vehicle, red_light, stop_sign
+    _route(114, 40, OT, EB, GW, TS),  # 191 m; broken_down_vehicle, unprotected_left_turn, signalised_junction; expert bound by green_light, oncoming_traffic, pedestrian, red_light, static_obstacle
+    _route(119, 40, MG, EB, TS),  # 40 m; parking_exit, unprotected_left_turn, signalised_junction, stop_sign_junction; expert bound by crossing_vehicle, lead_braking, lead_vehicle, merge_gap, red_light
+    _route(142, 30, EB, GW, TS),  # 172 m; unprotected_left_turn, signalised_junction, pedestrian_behind_parked; expert bound by green_light, oncoming_traffic, pedestrian, red_light
+    _route(145, 20, EB, GW, TS),  # 55 m; unprotected_left_turn, signalised_junction, stop_sign_junction, red_light_runner; expert bound by crossing_vehicle, green_light, lead_vehicle, oncoming_traffic, pedestrian, red_light, yellow_light
+    _route(183, 35, MG, EB),  # 29 m; parking_exit, unprotected_left_turn, signalised_junction; expert bound by lead_braking, lead_vehicle, merge_gap, yellow_light
+    _route(204, 40, MG, EB, TS),  # 52 m; parking_exit, unprotected_left_turn, signalised_junction, red_light_runner; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
+    _route(211, 25, MG, EB),  # 84 m; parking_exit, signalised_junction; expert bound by lead_braking, lead_vehicle, merge_gap, red_light
+    _route(214, 40, MG, EB),  # 30 m; parking_exit, signalised_junction, stop_sign_junction; expert bound by lead_braking, lead_vehicle, merge_gap, yellow_light
 )
-# 49 routes, 1450 s of expert driving, abilities {'overtaking': 17, 'emergency_brake': 30, 'traffic_signs': 27, 'merging': 8, 'give_way': 8}
+# 48 routes, 1425 s of expert driving, abilities {'overtaking': 9, 'merging': 8, 'emergency_brake': 39, 'traffic_signs': 33, 'give_way': 8}
 # fmt: on
 
 # two short routes for the tests and a first try of a policy (8 s: not a benchmark)
