@@ -88,9 +88,11 @@ def data_main(args: list[str]) -> None:
     ver.add_argument("--workers", type=int, default=1, help="processes decoding the images")
     sce = sub.add_parser(
         "scenarios",
-        help="shares of a synthetic dataroot's keyframes by what decides them (ability, cause)",
+        help="shares of a synthetic dataroot's keyframes by what decides them (ability, cause), "
+        "and how many of its standing keyframes end in a start",
     )
     sce.add_argument("--dataroot", type=Path, required=True)
+    sce.add_argument("--version", default="v1.0-trainval")
     sce.add_argument("--out", type=Path, default=None, help="also write the counts as JSON")
     ns = parser.parse_args(args)
 
@@ -116,7 +118,7 @@ def data_main(args: list[str]) -> None:
     elif ns.action == "scenarios":
         from datamodules.synthetic.scenario_stats import scenario_stats, stats_table
 
-        stats = scenario_stats(ns.dataroot)
+        stats = scenario_stats(ns.dataroot, ns.version)
         print(stats_table(stats))
         if ns.out is not None:
             ns.out.write_text(json.dumps(stats, indent=1))

@@ -4,7 +4,8 @@ Reads the synthetic expansion files (``synthetic/<scene>.json``) of a dataroot. 
 *camera-decided* when a cause only the cameras show binds the expert ego over its next 3 s (a
 light, a sign, a vehicle or pedestrian ahead or crossing:
 :data:`~datamodules.synthetic.scenarios.CAMERA_TAGS`); the rest is free driving, which the ego
-status and the road's curves decide.
+status and the road's curves decide. Whether the keyframes where the ego stands end in a start
+(:mod:`~datamodules.synthetic.start_stats`) needs the tables and the CAN bus expansion too.
 """
 
 from __future__ import annotations
@@ -17,10 +18,12 @@ from typing import Any
 from datamodules.nuscenes_reader import DatasetFormatError
 from datamodules.spec import ABILITIES, STOP_RULE_NAMES
 from datamodules.synthetic.scenarios import CAMERA_TAGS
+from datamodules.synthetic.start_stats import start_stats, start_table
 
 
-def scenario_stats(dataroot: str | Path) -> dict[str, Any]:
-    """Counts over every sample of every scene's synthetic expansion file."""
+def scenario_stats(dataroot: str | Path, version: str = "v1.0-trainval") -> dict[str, Any]:
+    """Counts over every sample of every scene's synthetic expansion file, and the standing /
+    start counts over the scenes of the ``version`` tables."""
     folder = Path(dataroot) / "synthetic"
     files = sorted(folder.glob("*.json")) if folder.is_dir() else []
     if not files:
@@ -51,6 +54,7 @@ def scenario_stats(dataroot: str | Path) -> dict[str, Any]:
         "tags": dict(sorted(tags.items())),
         "stop_rules": {name: rules.get(name, 0) for name in STOP_RULE_NAMES},
         "scenarios": dict(sorted(scenarios.items())),
+        "standing": start_stats(dataroot, version),
     }
 
 
@@ -73,4 +77,5 @@ def stats_table(stats: dict[str, Any]) -> str:
     lines += [row(f"stop rule in force: {k}", v) for k, v in stats["stop_rules"].items()]
     lines += ["", "| scenario | scenes |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in stats["scenarios"].items()]
+    lines += ["", *start_table(stats["standing"])]
     return "\n".join(lines)

@@ -243,8 +243,11 @@ def test_ma2t_data_scenarios_counts_every_keyframe_once(small_dataroot: Path, tm
     from ma2t_pl.cli import main
 
     main(
-        ["data", "scenarios", "--dataroot", str(small_dataroot), "--out", str(tmp_path / "s.json")]
-    )
+        [
+            "data", "scenarios", "--dataroot", str(small_dataroot), "--version", "v1.0-mini",
+            "--out", str(tmp_path / "s.json"),
+        ]
+    )  # fmt: skip
     stats = json.loads((tmp_path / "s.json").read_text())
     records = [
         r
