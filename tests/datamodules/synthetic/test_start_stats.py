@@ -109,12 +109,15 @@ def test_a_keyframe_the_can_bus_does_not_reach_is_named(tmp_path: Path) -> None:
         start_stats(root, VERSION)
 
 
-def test_standing_is_read_from_the_can_bus_not_the_poses(tmp_path: Path) -> None:
-    """Poses that drive at 5 m/s under a CAN bus that says 0.2 m/s: every keyframe stands (and
-    starts), so the speed is the CAN bus one the models read."""
+@pytest.mark.parametrize(("can_speed", "standing"), [(0.2, 4), (0.4, 0)])
+def test_standing_is_read_from_the_can_bus_not_the_poses(
+    tmp_path: Path, can_speed: float, standing: int
+) -> None:
+    """Poses that drive at 5 m/s under a CAN bus that says 0.2 (0.4) m/s: every keyframe stands
+    and starts (none stands), so the speed is the CAN bus one the models read."""
     scene = _scene("scene-0001", 10, -1, -1)
     for m in scene.can_bus:
-        m.velocity = (0.2, 0.0, 0.0)
+        m.velocity = (can_speed, 0.0, 0.0)
     write_dataroot(tmp_path, VERSION, [scene], image_size=(16, 9))
     stats = start_stats(tmp_path, VERSION)
-    assert (stats["keyframes"], stats["standing"], stats["starting"]) == (4, 4, 4)
+    assert (stats["keyframes"], stats["standing"], stats["starting"]) == (4, standing, standing)
