@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from datamodules.spec import SAMPLES_PER_SCENE
 from ma2t_pl.cli import main
 from tests.untouched import untouched
 
@@ -151,7 +152,7 @@ def test_data_generate_and_preview_commands(small_dataroot: Path, tmp_path: Path
     out = tmp_path / "gen"
     main(["data", "generate", f"--out={out}", "--scenes=1", "--seed=3", "--image-size", "32", "18"])
     assert (out / "v1.0-trainval" / "sample.json").is_file()
-    assert len(list((out / "samples" / "CAM_FRONT").glob("*.jpg"))) == 40
+    assert len(list((out / "samples" / "CAM_FRONT").glob("*.jpg"))) == SAMPLES_PER_SCENE
     png = tmp_path / "preview.png"
     main(["data", "preview", f"--dataroot={small_dataroot}", "--version=v1.0-mini", f"--out={png}"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -97,7 +97,7 @@ PRESETS: dict[str, Preset] = {
         generated=GeneratedData(scenes=3, samples_per_scene=8, image_size=(64, 36), seed=3),
         train_val_batches=1,
         eval_batches=1,
-        attack_steps=1,
+        attack_steps=3,  # a step or two from a random start need not climb above the clean loss
         attack_restarts=1,
         square_queries=2,
         dwaa_interval=1,
