@@ -151,6 +151,7 @@ SYNTHETIC_SCENES = 280  # the default synthetic dataset: 240 training and 40 val
 SYNTHETIC_VAL_SCENES = 40
 AGENT_FUTURE_STEPS = 12  # 6 s
 PLAN_STEPS = 6  # 3 s
+PLAN_DT = 1.0 / KEYFRAME_HZ  # s between a plan's waypoints (the first one PLAN_DT ahead)
 OCC_FRAMES = 5  # current + 4 future
 
 # nuScenes ego vehicle (Renault Zoe) footprint used for collision checks, metres.

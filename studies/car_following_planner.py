@@ -24,7 +24,7 @@ Besides them, ``kinematic``: the constant-acceleration, constant-yaw-rate rollou
 planners start from (``layers.kinematic_prior``), and ``blind`` itself. Planning L2 "at step"
 (UniAD), val split::
 
-    python studies/car_following_planner.py [--dataroot DIR --version v1.0-mini] [--val-scenes 8]
+    python studies/car_following_planner.py [--dataroot DIR --version v1.0-mini] [--val-scenes 40]
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ threshold::
 
     python studies/plan_speed_bias.py --ckpt runs/vanilla_uniad_mini/checkpoints/last.ckpt \
         [--ckpt ...] [--blind-planner blind_planner.pt] [--dataroot DIR --version V]
-        [--val-scenes 8]
+        [--val-scenes 40]
 
 Checkpoints rebuild their own model (class and arguments recorded in them); the blind planner
 is a file ``ma2t closed-loop`` wrote (``blind_planner.pt`` in its output folder).
@@ -41,6 +41,7 @@ from ma2t_pl.closed_loop.policies import load_blind_planner  # noqa: E402
 SPEED_BINS = ((0.0, 0.3), (0.3, 3.0), (3.0, 6.0), (6.0, 40.0))  # m/s, current speed
 STANDING = 0.3  # m/s
 BRAKE_SPEED = ControllerConfig().brake_speed
+BRAKE_RATIO = ControllerConfig().brake_ratio
 
 Planner = Callable[[Mapping[str, Tensor]], Tensor]
 
@@ -51,9 +52,11 @@ def desired_speeds(plans: Tensor) -> np.ndarray:
 
 
 def speed_table(current: np.ndarray, wanted: Mapping[str, np.ndarray]) -> dict[str, dict]:
-    """Per current-speed bin: samples, mean current speed, each source's mean desired speed and
-    its median ratio to the current speed (moving bins only); for standing samples, the share
-    of each source asking for more than the brake threshold."""
+    """Per current-speed bin: samples, mean current speed, each source's mean desired speed and,
+    in the moving bins, its median ratio to the current speed and the share of samples whose
+    plan makes the controller brake at once (the speed above ``brake_ratio`` times the desired
+    one, or the desired one below ``brake_speed``); for standing samples, the share of each
+    source asking for more than the brake threshold."""
     table: dict[str, dict] = {}
     for lo, hi in SPEED_BINS:
         sel = (current >= lo) & (current < hi)
@@ -64,6 +67,10 @@ def speed_table(current: np.ndarray, wanted: Mapping[str, np.ndarray]) -> dict[s
                 row[name] = float(speeds[sel].mean())
                 if lo >= STANDING:
                     row[f"{name} / current"] = float(np.median(speeds[sel] / current[sel]))
+                    brakes = (speeds[sel] < BRAKE_SPEED) | (
+                        current[sel] > BRAKE_RATIO * speeds[sel]
+                    )
+                    row[f"{name} brakes"] = float(brakes.mean())
         table[f"{lo:g}-{hi:g} m/s"] = row
     standing = current < STANDING
     table["standing: asks to move"] = {"samples": int(standing.sum())} | {

@@ -21,7 +21,7 @@ What a frame of the world holds is measured by ``studies/ego_predictability.py``
 of the ego's future); these fits measure how much of it a planner learns from the training
 scenes at hand::
 
-    python studies/planning_headroom.py [--dataroot DIR --version v1.0-mini] [--val-scenes 8]
+    python studies/planning_headroom.py [--dataroot DIR --version v1.0-mini] [--val-scenes 40]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from datamodules.datamodule import NuScenesDataModule
-from datamodules.spec import PLAN_STEPS
+from datamodules.spec import PLAN_STEPS, SYNTHETIC_VAL_SCENES
 from ma2t_pl.baselines import BLIND_MAX_STEPS, BLIND_SEEDS, PLAN_KEYS, blind_planner_report, gather
 
 LANE_HALF_WIDTH = 1.8  # metres either side of the ego's heading line (lidar x)
@@ -149,7 +149,7 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     """The dataroot options of the planning studies (default: the embedded synthetic data)."""
     parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
     parser.add_argument("--version", default="v1.0-trainval")
-    parser.add_argument("--val-scenes", type=int, default=8)
+    parser.add_argument("--val-scenes", type=int, default=SYNTHETIC_VAL_SCENES)
 
 
 def load_splits(

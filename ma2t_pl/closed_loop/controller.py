@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from datamodules.spec import PLAN_DT
+
 
 @dataclass(frozen=True)
 class PIDGains:
@@ -91,7 +93,7 @@ class ControllerConfig:
     aim_dist: float = 4.0  # m
     angle_thresh: float = 0.3  # in units of 90 degrees
     dist_thresh: float = 10.0  # m ahead (lidar y) within which a deviating target is trusted
-    waypoint_dt: float = 0.5  # s between the plan's waypoints
+    waypoint_dt: float = PLAN_DT  # s between the plan's waypoints (0.5)
     # Bench2Drive's UniAD agent zeroes the throttle above 5 m/s (uniad_b2d_agent.py, run_step);
     # its VAD agent does not. None: no cap, as the VAD agent.
     max_speed: float | None = None
@@ -124,7 +126,7 @@ def heading_angle(point: np.ndarray) -> float:
     return float(np.degrees(np.pi / 2 - np.arctan2(point[1], point[0])) / 90.0)
 
 
-def desired_speed(plan: np.ndarray, waypoint_dt: float = 0.5) -> float:
+def desired_speed(plan: np.ndarray, waypoint_dt: float = PLAN_DT) -> float:
     """The plan's mean speed over its consecutive waypoint pairs (Bench2Drive's ``desired_speed``)."""
     steps = np.linalg.norm(np.diff(plan, axis=0), axis=-1)
     return float(np.sum(steps / waypoint_dt / len(steps)))

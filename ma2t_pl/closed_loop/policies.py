@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from datamodules.spec import KEYFRAME_HZ, PLAN_STEPS
+from datamodules.spec import PLAN_DT, PLAN_STEPS
 from ma2t_pl.closed_loop.frames import world_to_lidar
 
 if TYPE_CHECKING:
@@ -33,7 +33,6 @@ if TYPE_CHECKING:
     from ma2t_pl.closed_loop.sensing import Observation
     from ma2t_pl.closed_loop.simulator import ClosedLoop
 
-WAYPOINT_DT = 1.0 / KEYFRAME_HZ
 EXPERT_DT = 0.1  # s: the expert's look-ahead steps the world at its own 10 Hz
 
 
@@ -63,7 +62,7 @@ class ExpertPolicy(Policy):
 
         sim = fork(obs.loop.sim)
         sim.ego_pose = None  # the copy's ego drives by its own IDM, from its current s and speed
-        every = round(WAYPOINT_DT / EXPERT_DT)
+        every = round(PLAN_DT / EXPERT_DT)
         points = []
         for step in range(1, PLAN_STEPS * every + 1):
             st = sim.state()
@@ -81,7 +80,7 @@ class ExpertPolicy(Policy):
 def arc_plan(speed: float, yaw_rate: float, lidar_ahead: float) -> np.ndarray:
     """The lidar origin's positions over the plan's horizon for a rear axle on an arc of
     constant ``speed`` and ``yaw_rate``, in the current lidar frame."""
-    t = np.arange(1, PLAN_STEPS + 1) * WAYPOINT_DT
+    t = np.arange(1, PLAN_STEPS + 1) * PLAN_DT
     yaw = yaw_rate * t
     if abs(yaw_rate) < 1e-6:
         x, y = speed * t, np.zeros_like(t)

@@ -19,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 from datamodules.nuscenes_reader import pose_matrix
-from datamodules.spec import KEYFRAME_HZ, PLAN_STEPS
+from datamodules.spec import PLAN_DT, PLAN_STEPS
 from datamodules.synthetic.nuscenes_writer import JPEG_QUALITY
 from datamodules.synthetic.render import Renderer, scene_renderer
 from datamodules.synthetic.rig import LIDAR_TRANSLATION
@@ -35,9 +35,8 @@ if TYPE_CHECKING:
     from ma2t_pl.closed_loop.simulator import ClosedLoop
 
 
-WAYPOINT_DT = 1.0 / KEYFRAME_HZ  # s between a plan's waypoints
 LIDAR_AHEAD = LIDAR_TRANSLATION[0]  # m: the lidar origin ahead of the rear axle (0.94)
-COMMAND_HORIZON_S = PLAN_STEPS * WAYPOINT_DT  # UniAD's command reads the plan's last point (3 s)
+COMMAND_HORIZON_S = PLAN_STEPS * PLAN_DT  # UniAD's command reads the plan's last point (3 s)
 
 
 @dataclass

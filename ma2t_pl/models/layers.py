@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, BEVGrid
+from datamodules.spec import COMMAND_NAMES, KEYFRAME_HZ, PLAN_DT, BEVGrid
 
 # Where a model reads ``batch["ego_status"]``: see :func:`checked_ego_status`.
 EgoStatus = Literal["planner", "bev", "none"]
@@ -262,7 +262,7 @@ def kinematic_prior(ego_status: Tensor, steps: int) -> Tensor:
     ``ego_status="planner"``, :func:`checked_ego_status`).
     """
 
-    dt = 1.0 / KEYFRAME_HZ
+    dt = PLAN_DT
     speed, accel, yaw_rate = ego_status[:, 0:1], ego_status[:, 1:2], ego_status[:, 3:4]
     ends = (torch.arange(steps + 1, dtype=ego_status.dtype, device=ego_status.device) * dt)[None]
     braking = accel < 0

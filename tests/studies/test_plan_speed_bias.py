@@ -30,6 +30,9 @@ def test_the_table_bins_by_current_speed_and_counts_standing_starts():
     assert table["0.3-3 m/s"]["p / current"] == pytest.approx(0.5)
     assert table["3-6 m/s"]["expert"] == pytest.approx(4.5)
     assert table["3-6 m/s"]["p / current"] == pytest.approx(0.8)
+    # Bench2Drive's rule: brake when the speed exceeds 1.1 x the desired one (5 > 1.1 x 4)
+    assert table["3-6 m/s"]["p brakes"] == 1.0 and table["3-6 m/s"]["expert brakes"] == 0.5
+    assert table["0.3-3 m/s"]["p brakes"] == 1.0 and table["0.3-3 m/s"]["expert brakes"] == 0.0
     assert table["6-40 m/s"] == {"samples": 0}
     standing = table["standing: asks to move"]
     assert standing == {"samples": 2, "expert": 0.5, "p": 0.0}
