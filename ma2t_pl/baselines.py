@@ -3,7 +3,9 @@
 They answer "does the model use its cameras?": a planner that sees only the ego status and the
 command (the AD-MLP lesson; trained on the models' own imitation loss, its training length
 picked on held-out training scenes and its figures the mean of three seeds, so the bar is a
-fitted planner, not an overfitted or handicapped one), the
+fitted planner, not an overfitted or handicapped one), once as a plain MLP (``blind_*``) and once
+as a residual on the kinematic rollout of the ego status that the models' plans are residuals
+on too (``blind_prior_*``), the
 per-command mean trajectory, constant-velocity extrapolation of
 the *true* current velocity for motion, and all-background maps and occupancy (IoU 0).
 ``ma2t baselines`` prints them for the validation split of a datamodule config.
@@ -18,8 +20,16 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from datamodules.spec import ABILITIES, ABILITY_NONE, COMMAND_NAMES, KEYFRAME_HZ, PLAN_STEPS
+from datamodules.spec import (
+    ABILITIES,
+    ABILITY_NONE,
+    COMMAND_NAMES,
+    EGO_STATUS_FIELDS,
+    KEYFRAME_HZ,
+    PLAN_STEPS,
+)
 from ma2t_pl.metrics.planning import horizon_index, plan_l2_errors
+from ma2t_pl.models.layers import kinematic_prior
 from ma2t_pl.models.losses import masked_l2_loss
 
 PLAN_KEYS = ("ego_status", "command", "ego_fut_traj", "ego_fut_mask")
@@ -74,10 +84,25 @@ def command_mean_planner(train: Mapping[str, Tensor]) -> Tensor:
 
 
 class BlindPlanner(nn.Module):
-    """An MLP from ego status and command to the 6 waypoints: no cameras at all."""
+    """An MLP from ego status and command to the 6 waypoints: no cameras at all.
 
-    def __init__(self, status_dim: int, hidden: int = 128) -> None:
+    ``prior=True`` makes the waypoints a residual on :func:`kinematic_prior` of the ego status
+    (constant acceleration and yaw rate), the structure both models' plans have with
+    ``ego_status: planner``: without it a model's lead over this planner mixes what its cameras
+    add with what its plan structure adds. ``status_mean`` / ``status_std`` standardise the
+    inputs (set by the fit); the prior reads the raw status.
+    """
+
+    def __init__(self, status_dim: int, hidden: int = 128, prior: bool = False) -> None:
         super().__init__()
+        if prior and status_dim < len(EGO_STATUS_FIELDS):
+            raise ValueError(
+                f"a blind planner on the kinematic prior needs the {len(EGO_STATUS_FIELDS)} ego "
+                f"status fields {EGO_STATUS_FIELDS}, got status_dim={status_dim}"
+            )
+        self.prior = prior
+        self.status_mean = torch.zeros(status_dim)
+        self.status_std = torch.ones(status_dim)
         self.net = nn.Sequential(
             nn.Linear(status_dim + len(COMMAND_NAMES), hidden),
             nn.ReLU(),
@@ -88,7 +113,11 @@ class BlindPlanner(nn.Module):
 
     def forward(self, status: Tensor, command: Tensor) -> Tensor:
         onehot = nn.functional.one_hot(command, len(COMMAND_NAMES)).to(status.dtype)
-        return self.net(torch.cat([status, onehot], dim=-1)).view(-1, PLAN_STEPS, 2)
+        plan = self.net(torch.cat([status, onehot], dim=-1)).view(-1, PLAN_STEPS, 2)
+        if self.prior:
+            raw = status * self.status_std + self.status_mean
+            plan = plan + kinematic_prior(raw[:, : len(EGO_STATUS_FIELDS)], PLAN_STEPS)
+        return plan
 
     def plan(self, data: Mapping[str, Tensor]) -> Tensor:
         """Waypoints for raw ``ego_status`` / ``command``, standardised as in training."""
@@ -103,6 +132,7 @@ def fit_blind_planner(
     seed: int = 0,
     holdout: Mapping[str, Tensor] | None = None,
     eval_every: int = 100,
+    prior: bool = False,
 ) -> tuple[BlindPlanner, list[tuple[int, float]]]:
     """Full-batch Adam on the mean waypoint displacement of ``train`` (inputs standardised).
 
@@ -121,7 +151,7 @@ def fit_blind_planner(
     # filled) is only centred: dividing by its ~0 spread turns any other value at test time
     # into millions of metres
     std = torch.where(std > 1e-6, std, torch.ones_like(std))
-    model = BlindPlanner(status.shape[1])
+    model = BlindPlanner(status.shape[1], prior=prior)
     for p in model.parameters():
         with torch.no_grad():
             p.copy_(torch.randn(p.shape, generator=generator) * 0.05)
@@ -161,7 +191,11 @@ def holdout_split(
 
 
 def select_blind_steps(
-    train: Mapping[str, Tensor], seed: int, max_steps: int = BLIND_MAX_STEPS, eval_every: int = 100
+    train: Mapping[str, Tensor],
+    seed: int,
+    max_steps: int = BLIND_MAX_STEPS,
+    eval_every: int = 100,
+    prior: bool = False,
 ) -> int:
     """The number of Adam steps with the lowest held-out error (``max_steps`` with one scene).
 
@@ -172,7 +206,9 @@ def select_blind_steps(
     if split is None:
         return max_steps
     fit, holdout = split
-    _, curve = fit_blind_planner(fit, max_steps, seed, holdout=holdout, eval_every=eval_every)
+    _, curve = fit_blind_planner(
+        fit, max_steps, seed, holdout=holdout, eval_every=eval_every, prior=prior
+    )
     finite = [(err, step) for step, err in curve if math.isfinite(err)]
     return min(finite)[1] if finite else max_steps
 
@@ -182,14 +218,17 @@ def blind_planner_report(
     val: Mapping[str, Tensor],
     seeds: tuple[int, ...] = BLIND_SEEDS,
     max_steps: int = BLIND_MAX_STEPS,
+    prior: bool = False,
 ) -> dict[str, float]:
     """The blind planner's val L2 at 1/2/3 s, the mean over ``seeds``; per seed, its avg and the
-    step count chosen on held-out training scenes (then trained on the whole training split)."""
+    step count chosen on held-out training scenes (then trained on the whole training split).
+    Keys start with ``blind_``, or ``blind_prior_`` for the planner on the kinematic prior."""
+    prefix = "blind_prior" if prior else "blind"
     runs = []
     report: dict[str, float] = {}
     for seed in seeds:
-        steps = select_blind_steps(train, seed, max_steps)
-        model, _ = fit_blind_planner(train, steps, seed)
+        steps = select_blind_steps(train, seed, max_steps, prior=prior)
+        model, _ = fit_blind_planner(train, steps, seed, prior=prior)
         plan = model.plan(val)
         run = plan_l2_at_steps(plan, val["ego_fut_traj"], val["ego_fut_mask"])
         if "ability" in val:  # the synthetic scenario labels: the same figure per ability
@@ -201,10 +240,10 @@ def blind_planner_report(
                     )
                     run[f"plan_l2_avg/{name}"] = group["plan_l2_avg"]
         runs.append(run)
-        report[f"blind_seed{seed}_steps"] = float(steps)
-        report[f"blind_seed{seed}_plan_l2_avg"] = runs[-1]["plan_l2_avg"]
+        report[f"{prefix}_seed{seed}_steps"] = float(steps)
+        report[f"{prefix}_seed{seed}_plan_l2_avg"] = runs[-1]["plan_l2_avg"]
     for key in runs[0]:
-        report[f"blind_{key}"] = sum(r[key] for r in runs) / len(runs)
+        report[f"{prefix}_{key}"] = sum(r[key] for r in runs) / len(runs)
     return report
 
 
@@ -251,6 +290,7 @@ def baseline_report(
     cm = plan_l2_at_steps(means[val["command"]], val["ego_fut_traj"], val["ego_fut_mask"])
     report.update({f"command_mean_{k}": v for k, v in cm.items()})
     report.update(blind_planner_report(train, val, max_steps=blind_max_steps))
+    report.update(blind_planner_report(train, val, max_steps=blind_max_steps, prior=True))
     report.update(constant_velocity_motion(val))
     report["map_iou_all_background"] = 0.0
     report["occ_iou_all_background"] = 0.0

@@ -10,16 +10,19 @@ import torch
 from datamodules.datamodule import NuScenesDataModule
 from ma2t_pl.baselines import (
     PLAN_KEYS,
+    BlindPlanner,
     blind_planner_report,
     command_mean_planner,
     constant_velocity_motion,
     fit_blind_planner,
     gather,
     holdout_split,
+    mean_waypoint_l2,
     plan_l2_at_steps,
     select_blind_steps,
 )
 from ma2t_pl.cli import main
+from ma2t_pl.models.layers import kinematic_prior
 
 
 def test_plan_l2_takes_the_value_at_1_2_3_seconds_and_skips_masked_samples():
@@ -117,12 +120,51 @@ def test_blind_planner_fits_the_mean_displacement_not_the_squared_error():
     assert model.plan(data).abs().max() < 1.0
 
 
+def test_blind_planner_on_the_prior_starts_at_the_kinematic_rollout():
+    status = torch.tensor([[8.0, -2.0, 0.4, 0.05], [0.0, 0.0, 0.0, 0.0]])
+    planner = BlindPlanner(4, prior=True)
+    planner.status_mean, planner.status_std = torch.full((4,), 0.5), torch.full((4,), 2.0)
+    for p in planner.net.parameters():
+        torch.nn.init.zeros_(p)
+    x = (status - planner.status_mean) / planner.status_std
+    plan = planner(x, torch.tensor([2, 2]))
+    assert torch.allclose(plan, kinematic_prior(status, 6), atol=1e-6)
+    assert plan[0, -1, 1] < 8.0 * 3.0  # braking at 2 m/s^2: short of constant speed
+    with pytest.raises(ValueError, match="status_dim=3"):
+        BlindPlanner(3, prior=True)
+
+
+def test_blind_planner_on_the_prior_fits_a_kinematic_future_better():
+    # futures that are exactly the ego status's rollout: the residual planner has nothing left to
+    # learn, the plain MLP must learn the rollout itself
+    g = torch.Generator().manual_seed(0)
+    n = 64
+    status = torch.stack(
+        [torch.rand(n, generator=g) * 12, torch.randn(n, generator=g), torch.zeros(n),
+         torch.randn(n, generator=g) * 0.1], dim=1,
+    )  # fmt: skip
+    data = {
+        "ego_status": status,
+        "command": torch.full((n,), 2),
+        "ego_fut_traj": kinematic_prior(status, 6),
+        "ego_fut_mask": torch.ones(n, 6),
+    }
+    plain, _ = fit_blind_planner(data, steps=300, seed=0)
+    prior, _ = fit_blind_planner(data, steps=300, seed=0, prior=True)
+    assert mean_waypoint_l2(prior, data) < 0.5 * mean_waypoint_l2(plain, data)
+
+
 def test_blind_report_is_the_mean_over_seeds():
     train, val = _planning_data(5), _planning_data(2, seed=1)
     report = blind_planner_report(train, val, seeds=(0, 1), max_steps=600)
     per_seed = [report["blind_seed0_plan_l2_avg"], report["blind_seed1_plan_l2_avg"]]
     assert report["blind_plan_l2_avg"] == pytest.approx(sum(per_seed) / 2)
     assert all(report[f"blind_seed{s}_steps"] % 100 == 0 for s in (0, 1))
+    prior = blind_planner_report(train, val, seeds=(0,), max_steps=300, prior=True)
+    assert set(prior) == {k.replace("blind_", "blind_prior_") for k in report} - {
+        "blind_prior_seed1_steps",
+        "blind_prior_seed1_plan_l2_avg",
+    }
 
 
 def test_baselines_command_reports_every_baseline(small_dataroot, tmp_path):
@@ -138,7 +180,8 @@ def test_baselines_command_reports_every_baseline(small_dataroot, tmp_path):
         ]
     )
     # four-sample scenes: no 3 s future exists, so only the 1 s values are defined
-    for key in ("command_mean_plan_l2_1s", "blind_plan_l2_1s", "motion_cv_ade"):
+    for key in ("command_mean_plan_l2_1s", "blind_plan_l2_1s", "blind_prior_plan_l2_1s",
+                "motion_cv_ade"):  # fmt: skip
         assert math.isfinite(report[key])
     assert math.isnan(report["blind_plan_l2_3s"])
     assert (tmp_path / "b.json").is_file()
@@ -207,3 +250,14 @@ def test_a_feature_constant_in_training_is_centred_not_blown_up():
     model, _ = fit_blind_planner(data, steps=300, seed=0)
     probe = {"ego_status": torch.tensor([[4.0, 0.0]]), "command": torch.tensor([2])}
     assert model.plan(probe).abs().max() < 50.0
+
+
+def test_a_saved_blind_planner_on_the_prior_loads_as_one(tmp_path):
+    from ma2t_pl.closed_loop.policies import load_blind_planner, save_blind_planner
+
+    data = _planning_data(3)
+    planner, _ = fit_blind_planner(data, steps=50, seed=0, prior=True)
+    save_blind_planner(planner, tmp_path / "blind.pt", steps=50)
+    loaded = load_blind_planner(tmp_path / "blind.pt")
+    assert loaded.prior
+    assert torch.equal(loaded.plan(data), planner.plan(data))

@@ -133,6 +133,7 @@ def save_blind_planner(planner: Any, path: Path, steps: int) -> None:
             "status_mean": planner.status_mean,
             "status_std": planner.status_std,
             "status_dim": int(planner.status_mean.shape[0]),
+            "prior": bool(planner.prior),
             "steps": int(steps),
         },
         path,
@@ -150,7 +151,7 @@ def load_blind_planner(path: Path) -> Any:
         raise FileNotFoundError(f"blind planner {path} does not exist")
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
-        planner = BlindPlanner(int(saved["status_dim"]))
+        planner = BlindPlanner(int(saved["status_dim"]), prior=bool(saved.get("prior", False)))
         planner.load_state_dict(saved["state_dict"])
     except (KeyError, RuntimeError, TypeError, ValueError) as err:
         raise ValueError(
