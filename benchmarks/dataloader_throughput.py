@@ -11,6 +11,7 @@ import argparse
 import time
 
 from datamodules.datamodule import NuScenesDataModule
+from datamodules.spec import SYNTHETIC_VAL_SCENES
 
 
 def throughput(dm: NuScenesDataModule, batches: int) -> float:
@@ -36,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     parser.add_argument("--batches", type=int, default=50)
-    parser.add_argument("--val-scenes", type=int, default=8)
+    parser.add_argument("--val-scenes", type=int, default=SYNTHETIC_VAL_SCENES)
     args = parser.parse_args(argv)
     for workers in args.workers:
         dm = NuScenesDataModule(

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from datamodules.spec import SYNTHETIC_SCENES
+from datamodules.spec import SYNTHETIC_SCENES, SYNTHETIC_VAL_SCENES
 
 if TYPE_CHECKING:
     from lightning.pytorch.cli import LightningCLI
@@ -135,14 +135,20 @@ def data_main(args: list[str]) -> None:
             raise SystemExit(1)
 
 
-def baselines_main(args: list[str]) -> dict[str, float]:
+def baselines_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ma2t baselines",
         description="Trivial baselines on the validation split: the numbers a model must beat.",
     )
     parser.add_argument("--dataroot", default=None, help="nuScenes dataroot (default: synthetic)")
     parser.add_argument("--version", default="v1.0-trainval")
-    parser.add_argument("--val-scenes", type=int, default=8)
+    parser.add_argument(
+        "--val-scenes",
+        type=int,
+        default=SYNTHETIC_VAL_SCENES,
+        help=f"the last N scenes are the val split (default {SYNTHETIC_VAL_SCENES}: the data's, the "
+        "one the models train and are judged on)",
+    )
     parser.add_argument(
         "--val-stride",
         type=int,
@@ -165,6 +171,11 @@ def baselines_main(args: list[str]) -> dict[str, float]:
         help="judge on the first N validation samples only, in loader order (the samples of an "
         "evaluation limited to its first N / batch-size batches; default: the whole split)",
     )
+    return parser
+
+
+def baselines_main(args: list[str]) -> dict[str, float]:
+    parser = baselines_parser()
     ns = parser.parse_args(args)
 
     from datamodules.datamodule import NuScenesDataModule

@@ -40,7 +40,7 @@ from torch.utils.data import DataLoader
 
 from datamodules.datamodule import NuScenesDataModule
 from datamodules.samples import collate_samples
-from datamodules.spec import DEFAULT_IMAGE_SIZE, KEYFRAME_HZ
+from datamodules.spec import DEFAULT_IMAGE_SIZE, KEYFRAME_HZ, SYNTHETIC_VAL_SCENES
 from datamodules.synthetic.rig import camera_rig
 from ma2t_pl.checkpoints import load_model_weights
 from ma2t_pl.metrics.motion import matched_agents, min_displacement_errors
@@ -126,7 +126,9 @@ def main(argv: list[str] | None = None) -> None:
         "--dataroot", help="nuScenes dataroot (default: the embedded synthetic one)"
     )
     parser.add_argument("--version", default="v1.0-trainval", help="the dataroot's table folder")
-    parser.add_argument("--val-scenes", type=int, default=8, help="val scenes (the data's split)")
+    parser.add_argument(
+        "--val-scenes", type=int, default=SYNTHETIC_VAL_SCENES, help="val scenes (the data's split)"
+    )
     parser.add_argument("--batches", type=int, default=0, help="batches to use (0: all)")
     parser.add_argument(
         "--history", type=int, default=0, help="previous keyframes of a temporal model (0: none)"

@@ -261,3 +261,16 @@ def test_a_saved_blind_planner_on_the_prior_loads_as_one(tmp_path):
     loaded = load_blind_planner(tmp_path / "blind.pt")
     assert loaded.prior
     assert torch.equal(loaded.plan(data), planner.plan(data))
+
+
+def test_the_reference_planners_are_fitted_and_judged_on_the_models_split():
+    # a blind planner fitted on other training scenes and judged on other val scenes than the
+    # models' is no reference for them: every --val-scenes default is the DataModule's
+    import inspect
+
+    from ma2t_pl.cli import baselines_parser
+    from ma2t_pl.closed_loop.cli import closed_loop_parser
+
+    models_split = inspect.signature(NuScenesDataModule).parameters["val_scenes"].default
+    assert baselines_parser().parse_args([]).val_scenes == models_split
+    assert closed_loop_parser().parse_args(["--out", "x"]).val_scenes == models_split

@@ -20,7 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from datamodules.spec import CAMERA_NAMES
+from datamodules.spec import CAMERA_NAMES, SYNTHETIC_VAL_SCENES
 from ma2t_pl.cli_types import positive_int
 from ma2t_pl.closed_loop.attacks import CameraAttackSpec, parse_attack
 from ma2t_pl.closed_loop.routes import ROUTE_SEED, ROUTE_SETS, select_routes
@@ -83,7 +83,12 @@ def closed_loop_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--dataroot", default=None, help="training data of the blind planner")
     p.add_argument("--cache-dir", default=None, help="data cache of the blind planner's fit")
-    p.add_argument("--val-scenes", type=int, default=8, help="scenes held out of its fit")
+    p.add_argument(
+        "--val-scenes",
+        type=int,
+        default=SYNTHETIC_VAL_SCENES,
+        help="scenes held out of its fit (default: the data's val split, as the models' fit)",
+    )
     return p
 
 
