@@ -40,8 +40,8 @@ from ma2t_pl.closed_loop.policies import load_blind_planner  # noqa: E402
 
 SPEED_BINS = ((0.0, 0.3), (0.3, 3.0), (3.0, 6.0), (6.0, 40.0))  # m/s, current speed
 STANDING = 0.3  # m/s
-BRAKE_SPEED = ControllerConfig().brake_speed
-BRAKE_RATIO = ControllerConfig().brake_ratio
+CONTROLLER = ControllerConfig()
+BRAKE_SPEED = CONTROLLER.brake_speed
 
 Planner = Callable[[Mapping[str, Tensor]], Tensor]
 
@@ -67,9 +67,7 @@ def speed_table(current: np.ndarray, wanted: Mapping[str, np.ndarray]) -> dict[s
                 row[name] = float(speeds[sel].mean())
                 if lo >= STANDING:
                     row[f"{name} / current"] = float(np.median(speeds[sel] / current[sel]))
-                    brakes = (speeds[sel] < BRAKE_SPEED) | (
-                        current[sel] > BRAKE_RATIO * speeds[sel]
-                    )
+                    brakes = CONTROLLER.brakes(speeds[sel], current[sel])
                     row[f"{name} brakes"] = float(brakes.mean())
         table[f"{lo:g}-{hi:g} m/s"] = row
     standing = current < STANDING

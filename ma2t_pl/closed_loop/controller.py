@@ -103,6 +103,12 @@ class ControllerConfig:
             # brake_speed > 0 keeps speed / desired_speed defined: a plan slower than it brakes.
             raise ValueError("brake_speed and waypoint_dt must be positive")
 
+    def brakes(self, desired: np.ndarray | float, speed: np.ndarray | float) -> np.ndarray:
+        """Bench2Drive's brake rule: the desired speed below ``brake_speed``, or the speed more
+        than ``brake_ratio`` times it (elementwise for arrays)."""
+        desired, speed = np.asarray(desired), np.asarray(speed)
+        return (desired < self.brake_speed) | (speed > self.brake_ratio * desired)
+
 
 @dataclass(frozen=True)
 class Control:
@@ -194,7 +200,7 @@ class PIDController:
                 angle = angle_target
 
         steer = float(np.clip(self.turn.step(angle), -1.0, 1.0))
-        brake = want < cfg.brake_speed or speed / want > cfg.brake_ratio
+        brake = bool(cfg.brakes(want, speed))
         delta = float(np.clip(want - speed, 0.0, cfg.clip_delta))
         throttle = float(np.clip(self.speed.step(delta), 0.0, cfg.max_throttle))
         if brake or (cfg.max_speed is not None and speed > cfg.max_speed):
