@@ -49,8 +49,9 @@ from datamodules.spec import (
 # (v2: the CAN bus expansion, which gives the ego's speed at a scene's first sample; v3: lanes,
 # their centrelines and the lane graph in the map expansion, every other file as in v2; v4: the
 # scenario world: traffic lights, stop signs, brake lamps, the synthetic expansion's labels; v5:
-# the manoeuvres: overtaking, merging and give-way scenes, their tags in the labels).
-SYNTHETIC_FORMAT = "v6"
+# the manoeuvres: overtaking, merging and give-way scenes, their tags in the labels; v7: drivers
+# brake for a stop line late and at a constant deceleration, not from afar by the IDM).
+SYNTHETIC_FORMAT = "v7"
 
 
 def official_split(version: str) -> tuple[set[str], set[str]]:

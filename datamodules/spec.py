@@ -160,12 +160,16 @@ EGO_WIDTH, EGO_LENGTH = 1.85, 4.084
 
 @dataclass(frozen=True)
 class BEVGrid:
-    """A square raster over the lidar frame (see the module docstring for the indexing)."""
+    """A raster over the lidar frame (see the module docstring for the indexing).
+
+    The default reaches 48 m ahead (lidar +y) and 16 m behind: a planner must see a stop line
+    before it brakes for it, and at 10 m/s that is 26 m ahead plus the 30 m of its horizon.
+    """
 
     x_min: float = -32.0
     x_max: float = 32.0
-    y_min: float = -32.0
-    y_max: float = 32.0
+    y_min: float = -16.0
+    y_max: float = 48.0
     resolution: float = 1.0
 
     def __post_init__(self) -> None:

@@ -51,8 +51,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from model_args import parse_model_args  # noqa: E402
 
 STANDING_SPEED = 0.5  # m/s: agents below it count as standing
-# m from the lidar origin: the BEV grid's sides are 32 m away, its corners 45.3 m
-DISTANCE_BINS = (0.0, 10.0, 20.0, 32.0, 46.0)
+# m from the lidar origin: the BEV grid's sides are 16-48 m away, its far corners 57.7 m
+DISTANCE_BINS = (0.0, 10.0, 20.0, 32.0, 48.0, 58.0)
 
 
 def depth_per_pixel_row(distance: torch.Tensor, image_size=DEFAULT_IMAGE_SIZE) -> torch.Tensor:

@@ -13,7 +13,8 @@ training scenes, mean over seeds) on the first ``n`` training scenes for each ``
 * ``route``: plus the curve speed limit of the ego's own route 0, 10, 20 and 30 m ahead (what a
   planner reading the map along its route could know);
 * ``blocker``: plus the obstacle the ego's simulated driver itself reacts to at that instant
-  (free gap, its speed along the ego's path, presence: the IDM inputs of ``agents.Simulation``);
+  (free gap, its speed along the ego's path, presence: the IDM inputs of ``agents.Simulation``)
+  and the stop line that demands the ego stop (its gap, presence);
 * ``blocker_route``: both.
 
 ``route`` and ``blocker`` come from re-running the world's simulation, not from the dataset,
@@ -53,7 +54,8 @@ ROUTE_LOOKAHEAD = (0.0, 10.0, 20.0, 30.0)  # metres ahead on the ego's route
 SPEED_CAP = 20.0  # m/s: the route's speed limit on a straight is unbounded
 GAP_CAP = 80.0  # m: no obstacle in the ego's corridor
 KEYS = PLAN_KEYS + ("gt_boxes", "agent_mask")
-SIM_FEATURES = 3 + len(ROUTE_LOOKAHEAD)  # gap, speed, presence, speed limits
+BLOCKER_FEATURES = 5  # obstacle gap, speed, presence; the stop line's gap, presence
+SIM_FEATURES = BLOCKER_FEATURES + len(ROUTE_LOOKAHEAD)  # and the route's speed limits
 
 
 def simulator_features(seed: int, index: int, samples: int = SAMPLES_PER_SCENE) -> np.ndarray:
@@ -68,9 +70,11 @@ def simulator_features(seed: int, index: int, samples: int = SAMPLES_PER_SCENE) 
         state = sim.state()
         if step % per_keyframe == 0:
             gap, lead_speed, blocker = sim.obstacles(state)  # the ego is vehicle 0
+            line = sim.ego_line_gap()
             _, _, limits = sim._lookup(sim.path_index[:1], sim.s[:1] + ahead)
             rows.append(
                 [min(gap[0], GAP_CAP) / GAP_CAP, lead_speed[0], float(blocker[0] >= 0)]
+                + [min(line, GAP_CAP) / GAP_CAP, float(np.isfinite(line))]
                 + list(np.minimum(limits, SPEED_CAP))
             )
         sim.step(1.0 / SIM_HZ, state.xy[0])
@@ -131,8 +135,8 @@ def add_simulator_features(
 PLANNER_INPUTS: dict[str, Callable[[Mapping[str, Tensor]], Tensor]] = {
     # no futures kept, and the stop-line inputs are the scenario labels' (headroom script)
     **{k: v for k, v in PRIVILEGED_INPUTS.items() if k in ("blind", "lead", "agents")},
-    "route": lambda d: torch.cat([d["ego_status"], d["sim"][:, 3:]], dim=1),
-    "blocker": lambda d: torch.cat([d["ego_status"], d["sim"][:, :3]], dim=1),
+    "route": lambda d: torch.cat([d["ego_status"], d["sim"][:, BLOCKER_FEATURES:]], dim=1),
+    "blocker": lambda d: torch.cat([d["ego_status"], d["sim"][:, :BLOCKER_FEATURES]], dim=1),
     "blocker_route": lambda d: torch.cat([d["ego_status"], d["sim"]], dim=1),
 }
 

@@ -35,6 +35,13 @@ IDM_COMFORT_BRAKE = 2.5  # m/s^2
 IDM_MIN_GAP = 2.0  # m
 IDM_HEADWAY = 1.3  # s
 MAX_BRAKE = 8.0  # m/s^2
+# a stop line is not followed like a lead: a driver keeps its speed until the stop needs
+# LINE_BRAKE, then brakes at that constant deceleration to stand LINE_MARGIN before the line,
+# so the ego's speed and acceleration do not tell a light or a sign ahead, the cameras do
+LINE_BRAKE = 2.0  # m/s^2
+LINE_MARGIN = 1.0  # m
+LINE_HOLD = 0.5  # m of room left within which a slow vehicle stands
+LINE_HOLD_SPEED = 0.5  # m/s
 # a vehicle's corridor: its path from its centre to front + base + per_speed * v metres ahead,
 # as wide as the vehicle plus the margin; a box reaching in with a gap above -OVERLAP blocks it
 CORRIDOR_BASE = 8.0  # m
@@ -72,6 +79,23 @@ def idm_acceleration(
     )
     acc = IDM_MAX_ACCEL * (1 - (v / desired_speed) ** 4 - interaction)
     return np.clip(acc, -MAX_BRAKE, IDM_MAX_ACCEL)
+
+
+def stop_line_limits(
+    speed: np.ndarray, gap: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per vehicle with a line ``gap`` metres ahead that demands a stop (inf: none): the speed
+    it may still approach at (``LINE_BRAKE`` stops it in the room left) and the acceleration
+    the line imposes (inf while the braking point is ahead; the constant deceleration that
+    stops it there once reached; standing at the line)."""
+    room = gap - LINE_MARGIN
+    line = np.isfinite(gap)
+    cap = np.where(line, np.sqrt(2 * LINE_BRAKE * np.maximum(room, 0.0)), np.inf)
+    need = speed**2 / (2 * np.maximum(room, 1e-3))
+    accel = np.where(line & (need >= LINE_BRAKE), -np.minimum(need, MAX_BRAKE), np.inf)
+    at_line = line & (room < LINE_HOLD) & (speed < LINE_HOLD_SPEED)  # no creeping over it
+    accel = np.where(at_line, np.maximum(-speed / dt, -MAX_BRAKE), accel)
+    return cap, accel
 
 
 @dataclass
@@ -271,6 +295,13 @@ class Simulation:
         lawful = control.kind == STOP_SIGN or control.state(self.time) != GREEN
         return int(self.rules.control[r]), bool(stop[r]) and lawful
 
+    def ego_line_gap(self) -> float:
+        """Metres from the ego's front to the nearest line that demands it stop now (inf:
+        none): what its driver brakes for, whatever the light shows the cameras."""
+        gap, stop = self.rules.demands(self.time, self.s, self.v, self.front)
+        mine = stop & (self.rules.actor == 0)
+        return float(gap[mine].min()) if mine.any() else float("inf")
+
     def step(self, dt: float, ego_xy: np.ndarray) -> None:
         st = self.state()
         veh = self.vehicles
@@ -279,10 +310,11 @@ class Simulation:
         slot = np.full(len(self.actors), -1)
         slot[veh] = np.arange(len(veh))
         line_of = np.full(len(veh), -1)
+        to_line = np.full(len(veh), np.inf)  # the nearest line that demands a stop
         for r in np.flatnonzero(line_stop):
             n = slot[self.rules.actor[r]]
-            if line_gap[r] < gap[n]:
-                gap[n], lead_v[n], blocker[n], line_of[n] = line_gap[r], 0.0, -1, r
+            if line_gap[r] < to_line[n]:
+                to_line[n], line_of[n] = line_gap[r], r
         gate_tag = self._hold_at_gates(gap, lead_v, blocker, line_stop)
         _, _, vlim = self._lookup(self.path_index[veh], self.s[veh])
         factor = np.ones(len(veh))
@@ -290,13 +322,20 @@ class Simulation:
             for t0, t1, f in self.actors[i].events:
                 if t0 <= self.time < t1:
                     factor[n] = f
-        v_des = np.maximum(np.minimum(self.v0[veh] * factor, vlim), 0.05)
         v = self.v[veh]
-        acc = idm_acceleration(v, v_des, gap, lead_v)
-        free = idm_acceleration(v[:1], v_des[:1], np.full(1, np.inf), np.zeros(1))[0]
+        line_cap, line_acc = stop_line_limits(v, to_line, dt)
+        v_road = np.minimum(self.v0[veh] * factor, vlim)
+        # the cap only paces an approach below it; above it the line's own braking rules
+        v_des = np.maximum(np.minimum(v_road, np.maximum(line_cap, v)), 0.05)
+        v_road = np.maximum(v_road, 0.05)
+        acc = np.minimum(idm_acceleration(v, v_des, gap, lead_v), line_acc)
+        by_line = (acc < idm_acceleration(v, v_road, gap, lead_v) - 1e-9) & (line_of >= 0)
+        free = idm_acceleration(v[:1], v_road[:1], np.full(1, np.inf), np.zeros(1))[0]
         self.ego_cause = ""
-        if free - acc[0] > BINDING_ACCEL or (v[0] < 0.1 and np.isfinite(gap[0])):
-            self.ego_cause = gate_tag or self._cause(st, int(blocker[0]), int(line_of[0]))
+        bound = np.isfinite(gap[0]) or by_line[0]
+        if free - acc[0] > BINDING_ACCEL or (v[0] < 0.1 and bound):
+            line = int(line_of[0]) if by_line[0] else -1
+            self.ego_cause = gate_tag or self._cause(st, int(blocker[0]), line)
         if not self.ego_cause:  # driving through a manoeuvre the cameras decided
             for g in self.gates:
                 if g.zone[0] <= self.s[0] <= g.s_clear:

@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
-from datamodules.spec import CAMERA_NAMES  # noqa: E402
+from datamodules.spec import CAMERA_NAMES, DEFAULT_BEV_GRID  # noqa: E402
 from ma2t_pl.metrics.abilities import GROUPS  # noqa: E402
 
 PLAN_METRIC = "plan_l2_at_avg"
@@ -421,8 +421,9 @@ def _draw_bev(ax: Any, panel: SamplePanel, batch: Mapping[str, Any]) -> None:
     plan = out["plan_traj"][0].detach().cpu().numpy()
     ax.plot(plan[:, 0], plan[:, 1], color="C3", marker="o", ms=2, lw=1.5, label="plan")
     ax.set_aspect("equal")
-    ax.set_xlim(-32, 32)
-    ax.set_ylim(-32, 32)
+    grid = DEFAULT_BEV_GRID
+    ax.set_xlim(grid.x_min, grid.x_max)
+    ax.set_ylim(grid.y_min, grid.y_max)
     ax.set_xlabel("x (m, lidar)")
     ax.set_ylabel("y (m, forward)")
     ax.legend(fontsize=6, loc="lower right")

@@ -6,7 +6,7 @@ prediction ``occ_logits > 0`` and the target ``occ_future > 0.5``. Two areas:
 * ``occ_iou_near``: cells whose centre lies in the ``near_size_m`` x ``near_size_m`` square
   (30 x 30 m, as UniAD) centred on the lidar origin;
 * ``occ_iou_far``: the *whole* BEV grid. UniAD's "far" is 100 x 100 m; here it is whatever the
-  grid covers (``spec.DEFAULT_BEV_GRID``: 64 x 64 m), so the numbers are not comparable with it.
+  grid covers (``spec.DEFAULT_BEV_GRID``: 64 x 64 m, 48 m ahead), so the numbers are not comparable with it.
 """
 
 from __future__ import annotations

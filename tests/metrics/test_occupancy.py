@@ -5,21 +5,22 @@ from datamodules import spec
 from ma2t_pl.metrics.occupancy import OccupancyIoU, near_window
 
 
-def test_near_window_is_the_central_30_m_square_of_the_default_grid():
+def test_near_window_is_the_30_m_square_around_the_ego_of_the_default_grid():
     window = near_window(spec.DEFAULT_BEV_GRID, 30.0)
     assert int(window.sum()) == 900  # 30 x 30 cells of 1 m
     rows, cols = window.nonzero().unbind(1)
-    # centre of row 17 is y = -32 + 17.5 = -14.5, of row 46 y = 14.5
-    assert (int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())) == (17, 46, 17, 46)
+    # the grid starts 16 m behind: row 1's centre is y = -16 + 1.5 = -14.5, row 30's y = 14.5;
+    # column 17's centre is x = -32 + 17.5 = -14.5
+    assert (int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())) == (1, 30, 17, 46)
 
 
 def test_near_and_far_iou_over_all_frames():
     hb, wb = spec.DEFAULT_BEV_GRID.shape
     logits = torch.full((1, spec.OCC_FRAMES, hb, wb), -1.0)
     target = torch.zeros(1, spec.OCC_FRAMES, hb, wb)
-    logits[0, 0, 32, 32] = target[0, 0, 32, 32] = 1.0  # TP next to the ego
+    logits[0, 0, 16, 32] = target[0, 0, 16, 32] = 1.0  # TP next to the ego
     logits[0, 1, 0, 0] = 1.0  # FP in the far corner, outside the near window
-    target[0, 4, 20, 40] = 1.0  # FN at (x, y) = (8.5, -11.5), inside the near window
+    target[0, 4, 20, 40] = 1.0  # FN at (x, y) = (8.5, 4.5), inside the near window
     metric = OccupancyIoU()
     metric.update({"occ_logits": logits}, {"occ_future": target})
     res = metric.compute()

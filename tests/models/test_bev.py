@@ -20,7 +20,7 @@ def camera_index_features(height: int = 9, width: int = 16) -> torch.Tensor:
 
 
 def test_bev_cell_centres_follow_the_spec_indexing() -> None:
-    centres = bev_cell_centres(BEVGrid(), (64, 64))
+    centres = bev_cell_centres(BEVGrid(-32.0, 32.0, -32.0, 32.0), (64, 64))
     assert centres[0, 0].tolist() == [-31.5, -31.5]
     assert centres[0, 1].tolist() == [-30.5, -31.5]  # columns run along +x
     assert centres[1, 0].tolist() == [-31.5, -30.5]  # rows run along +y (forward)

@@ -84,4 +84,4 @@ def test_one_pixel_row_spans_distance_squared_over_focal_times_height():
     }
     table = script.by_distance(rows).splitlines()
     assert len(table) == 5 and table[2].split()[:4] == ["10-20", "m", "1", "0.20"]
-    assert table[4].split()[:4] == ["32-46", "m", "1", "0.40"]  # every agent falls in a bin
+    assert table[4].split()[:4] == ["32-48", "m", "1", "0.40"]  # every agent falls in a bin

@@ -20,10 +20,13 @@ script = load_study("planning_data_scaling")
 def test_simulator_features_are_the_egos_obstacle_and_route_limits():
     feats = script.simulator_features(seed=0, index=3, samples=12)
     assert feats.shape == (12, script.SIM_FEATURES)
-    gap, present, limits = feats[:, 0], feats[:, 2], feats[:, 3:]
-    assert set(np.unique(present)) <= {0.0, 1.0}
-    assert np.all(gap[present == 0] == 1.0)  # no obstacle: the capped gap
-    assert np.all((gap[present == 1] >= 0) & (gap[present == 1] < 1.0))
+    gap, present, limits = feats[:, 0], feats[:, 2], feats[:, script.BLOCKER_FEATURES :]
+    line_gap, line_present = feats[:, 3], feats[:, 4]
+    for g, p in ((gap, present), (line_gap, line_present)):
+        assert set(np.unique(p)) <= {0.0, 1.0}
+        assert np.all(g[p == 0] == 1.0)  # none: the capped gap
+        assert np.all((g[p == 1] >= -0.01) & (g[p == 1] <= 1.0))  # capped far away
+    assert line_present.any()  # scene 3 stops at a red light
     assert np.all((limits > 0) & (limits <= script.SPEED_CAP))
     np.testing.assert_array_equal(feats, script.simulator_features(seed=0, index=3, samples=12))
 

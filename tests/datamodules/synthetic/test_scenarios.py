@@ -12,7 +12,7 @@ import pytest
 from datamodules.rotations import yaw_matrix
 from datamodules.scene_files import synthetic_file
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, STOP_RULE_NAMES
-from datamodules.synthetic.agents import Simulation
+from datamodules.synthetic.agents import LINE_BRAKE, LINE_HOLD, LINE_MARGIN, Simulation
 from datamodules.synthetic.collisions import expert_collisions
 from datamodules.synthetic.ground import GroundTexture
 from datamodules.synthetic.recording import generate_scene
@@ -80,6 +80,30 @@ def test_expert_never_collides_and_obeys_every_light_and_sign() -> None:
 @pytest.mark.slow
 def test_expert_never_collides_over_200_scenes() -> None:
     _check_scenes(seed=1, count=200)
+
+
+def test_a_driver_brakes_for_a_stop_line_late_and_at_a_constant_deceleration() -> None:
+    # scene 3 of seed 0: the ego cruises towards a light that turns red on its approach
+    sim = build_scene(0, 3).simulation
+    dt = 1.0 / SIM_HZ
+    coasting, braking = [], []
+    for _ in range(200):
+        gap, v = sim.ego_line_gap(), float(sim.v[0])
+        if np.isfinite(gap) and v < 0.05:
+            break  # standing at the line
+        sim.step(dt, sim.state().xy[0])
+        if not np.isfinite(gap) or v < 1.0:
+            continue
+        need = v**2 / (2 * (gap - LINE_MARGIN))
+        (braking if need >= LINE_BRAKE else coasting).append((need, float(sim.accel[0])))
+    assert len(coasting) > 10 and len(braking) > 10
+    # before its braking point the line does not slow it (the IDM would from 80 m away)
+    assert min(a for _, a in coasting) > -0.5
+    for need, accel in braking:  # then the constant deceleration that stops it at the line
+        assert need < 1.25 * LINE_BRAKE
+        assert accel == pytest.approx(-need, abs=0.3)
+    assert sim.v[0] < 0.05
+    assert LINE_MARGIN - 0.1 < gap < LINE_MARGIN + LINE_HOLD
 
 
 def test_signal_plan_cycles_each_group_green_yellow_red_with_an_all_red_gap() -> None:
