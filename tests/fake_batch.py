@@ -30,6 +30,7 @@ from datamodules.spec import (
     OCC_CLASSES,
     OCC_FRAMES,
     PLAN_STEPS,
+    STOP_RULE_RED_LIGHT,
     BEVGrid,
 )
 from datamodules.synthetic.rig import camera_rig, lidar_calibration
@@ -170,6 +171,10 @@ def make_batch(
         "map_vector_labels": vector_labels,
         "occ_future": occ,
         "occ_mask": torch.ones(b, occ.shape[1]),
+        # a red light's line 12 m ahead for every other sample, none for the rest
+        "stop_line": torch.tensor([[-3.0, 12.0], [3.0, 12.0]]).expand(b, 2, 2)
+        * (torch.arange(b) % 2 == 0).float()[:, None, None],
+        "stop_rule": (torch.arange(b) % 2 == 0).long() * STOP_RULE_RED_LIGHT,
         "lidar2global": torch.eye(4).expand(b, 4, 4).clone(),
         "scene_index": torch.zeros(b, dtype=torch.long),
         "frame_index": torch.arange(b),

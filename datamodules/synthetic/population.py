@@ -97,6 +97,9 @@ class Spawner:
         return [(t0, t0 + float(self.rng.uniform(2.0, 5.0)), factor)]
 
 
+LEAD_EVENT_P = 0.25  # chance that a lead in the ego's lane stops or slows hard at a random time
+
+
 def populate(sp: Spawner, lay: Layout, ego: Actor, cruise: float, duration: float) -> None:
     rng = sp.rng
     span = (ego.s - 35.0, ego.s + cruise * duration + 40.0)
@@ -111,11 +114,12 @@ def populate(sp: Spawner, lay: Layout, ego: Actor, cruise: float, duration: floa
         rank = float(rng.uniform(0.01, 1.0))  # drawn before the events: scenes stay the same
         sp.vehicle(category, path, s, speed, v0, sp.brake_events(duration, events_p), rank)
 
-    # ego lane: up to two leads (often braking) and a follower
+    # ego lane: up to two leads (sometimes braking for no cause the cameras could show in
+    # advance: rare, or the ego's future would be mostly chance) and a follower
     ahead = ego.s
     for _ in range(int(rng.choice([0, 1, 1, 2]))):
         ahead += float(rng.uniform(14.0, 32.0))
-        vehicle(ego_path, ahead, cruise * float(rng.uniform(0.7, 1.0)), 0.7)
+        vehicle(ego_path, ahead, cruise * float(rng.uniform(0.7, 1.0)), LEAD_EVENT_P)
     if rng.random() < 0.6:
         vehicle(ego_path, ego.s - float(rng.uniform(10.0, 25.0)), cruise, 0.2)
     # other same-direction lanes, then oncoming traffic along the whole stretch the ego covers

@@ -58,6 +58,7 @@ from ma2t_pl.models.losses import (
     wta_trajectory_loss,
 )
 from ma2t_pl.models.matching import match_detections
+from ma2t_pl.models.traffic_rules import TrafficRuleHead, traffic_rule_loss
 
 UNIAD_TARGET_KEYS: tuple[str, ...] = (
     "gt_boxes",
@@ -70,6 +71,8 @@ UNIAD_TARGET_KEYS: tuple[str, ...] = (
     "occ_future",
     "ego_fut_traj",
     "ego_fut_mask",
+    "stop_line",
+    "stop_rule",
 )
 
 
@@ -146,6 +149,7 @@ class UniADMini(EndToEndModel):
         dense_velocity: bool = False,
         dense_offset: bool = False,
         ego_status: EgoStatus = "planner",
+        traffic_rules: bool = True,
     ) -> None:
         super().__init__()
         self.ego_status = checked_ego_status(ego_status, type(self).__name__)
@@ -195,6 +199,8 @@ class UniADMini(EndToEndModel):
         self.plan_agent_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
         self.plan_bev_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
         self.plan_head = mlp(dim, dim, PLAN_STEPS * 2)
+        # the traffic-rule query joins the BEV tokens the planner attends
+        self.traffic_rules = TrafficRuleHead(dim, grid) if traffic_rules else None
 
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
@@ -256,8 +262,12 @@ class UniADMini(EndToEndModel):
             ego = ego + self.ego_status_embed(batch["ego_status"])
         ego = ego.unsqueeze(1)
         agent_ctx = self.plan_agent(ctx[:, :q]).amax(dim=2)
+        scene = tokens
+        if self.traffic_rules is not None:
+            rule_q, out["stop_rule_logits"], out["stop_line_ahead"] = self.traffic_rules(tokens)
+            scene = torch.cat([tokens, rule_q], dim=1)
         for agent_attn, bev_attn in zip(self.plan_agent_attn, self.plan_bev_attn, strict=True):
-            ego = bev_attn(agent_attn(ego, agent_ctx), tokens)
+            ego = bev_attn(agent_attn(ego, agent_ctx), scene)
         plan = self.plan_head(ego.squeeze(1)).view(b, PLAN_STEPS, 2).cumsum(dim=1)
         if self.ego_status == "planner":  # a residual on the ego status's rollout
             plan = kinematic_prior(batch["ego_status"], PLAN_STEPS) + plan
@@ -310,6 +320,11 @@ class UniADMini(EndToEndModel):
             torch.cat([*rows_mask, ego_mask]),
         )
         plan = masked_l2_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
+        plan = plan + plan_collision_loss(out["plan_traj"], batch)
+        if self.traffic_rules is not None:
+            plan = plan + traffic_rule_loss(
+                out["stop_rule_logits"], out["stop_line_ahead"], batch, self.traffic_rules.reach
+            )
         return {
             "track": track,
             "map": dice_bce_loss(out["map_seg"], batch["map_masks"]),
@@ -317,5 +332,5 @@ class UniADMini(EndToEndModel):
             "occ": dice_bce_loss(
                 out["occ_logits"], batch["occ_future"], mask=batch.get("occ_mask")
             ),
-            "plan": plan + plan_collision_loss(out["plan_traj"], batch),
+            "plan": plan,
         }

@@ -66,6 +66,7 @@ from ma2t_pl.models.losses import (
     wta_trajectory_loss,
 )
 from ma2t_pl.models.matching import match_detections, match_polylines
+from ma2t_pl.models.traffic_rules import TrafficRuleHead, traffic_rule_loss
 
 VAD_TARGET_KEYS: tuple[str, ...] = (
     "gt_boxes",
@@ -79,6 +80,8 @@ VAD_TARGET_KEYS: tuple[str, ...] = (
     "map_vector_labels",
     "ego_fut_traj",
     "ego_fut_mask",
+    "stop_line",
+    "stop_rule",
 )
 
 
@@ -151,6 +154,7 @@ class VADMini(EndToEndModel):
         dense_velocity: bool = False,
         dense_offset: bool = False,
         ego_status: EgoStatus = "planner",
+        traffic_rules: bool = True,
     ) -> None:
         super().__init__()
         self.ego_status = checked_ego_status(ego_status, type(self).__name__)
@@ -177,6 +181,8 @@ class VADMini(EndToEndModel):
         self.map_cls = mlp(dim, dim, len(MAP_VECTOR_CLASSES) + 1)
         self.map_pts = mlp(dim, dim, MAP_VECTOR_POINTS * 2)
         self.map_seg_head = DenseHead(dim, len(MAP_CLASSES), grid.shape)
+        # the traffic-rule query joins the map queries (the stop line is a map element)
+        self.traffic_rules = TrafficRuleHead(dim, grid) if traffic_rules else None
         # motion: the context is the map queries
         self.motion = MotionDecoder(dim, modes, AGENT_FUTURE_STEPS, grid, num_contexts=1)
         # plan
@@ -215,6 +221,9 @@ class VADMini(EndToEndModel):
         out["map_vector_labels"] = map_labels
         out["map_seg"] = self.map_seg_head(bev)
 
+        if self.traffic_rules is not None:
+            rule_q, out["stop_rule_logits"], out["stop_line_ahead"] = self.traffic_rules(tokens)
+            map_q = torch.cat([map_q, rule_q], dim=1)
         agents = self.inject("det", standardise(det_q))
         map_ctx = self.inject("map", standardise(map_q))
         mode_q, trajs, mode_scores = self.motion(agents, code[..., :2], [map_ctx], code[..., 8:10])
@@ -278,9 +287,9 @@ class VADMini(EndToEndModel):
         motion, _ = wta_trajectory_loss(traj, scores, gt, mask)
 
         plan = masked_l1_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
-        return {
-            "det": det,
-            "map": vectors + seg,
-            "motion": motion,
-            "plan": plan + plan_collision_loss(out["plan_traj"], batch),
-        }
+        plan = plan + plan_collision_loss(out["plan_traj"], batch)
+        if self.traffic_rules is not None:
+            plan = plan + traffic_rule_loss(
+                out["stop_rule_logits"], out["stop_line_ahead"], batch, self.traffic_rules.reach
+            )
+        return {"det": det, "map": vectors + seg, "motion": motion, "plan": plan}

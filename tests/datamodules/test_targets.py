@@ -18,7 +18,9 @@ from datamodules.spec import (
 )
 from tests.datamodules.constructed import EGO_X, LIDAR_AHEAD, LIDAR_UP
 
-GRID = BEVGrid(-32.0, 32.0, -32.0, 32.0)  # 64 x 64 cells of 1 m; cell (i, j) centre = (-31.5 + j, -31.5 + i)
+GRID = BEVGrid(
+    -32.0, 32.0, -32.0, 32.0
+)  # 64 x 64 cells of 1 m; cell (i, j) centre = (-31.5 + j, -31.5 + i)
 
 
 @pytest.fixture(scope="module")

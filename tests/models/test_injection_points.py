@@ -16,18 +16,19 @@ from tests.models.model_checks import COARSE_GRID, small_model
 DET = ("det_boxes", "det_scores")
 MOTION = ("motion_trajs", "motion_scores")
 VAD_MAP = ("map_seg", "map_vectors", "map_vector_scores")
+RULES = ("stop_rule_logits", "stop_line_ahead")  # the traffic-rule head reads the BEV
 
 # point -> float outputs downstream of it (everything else must stay identical)
 DOWNSTREAM: dict[str, dict[str, tuple[str, ...]]] = {
     "uniad_mini": {
-        "img": (*DET, "map_seg", *MOTION, "occ_logits", "plan_traj"),
+        "img": (*DET, "map_seg", *MOTION, "occ_logits", *RULES, "plan_traj"),
         "track_motion": (*MOTION, "occ_logits", "plan_traj"),
         "map_motion": (*MOTION, "occ_logits", "plan_traj"),
         "motion_occ": ("occ_logits",),
         "motion_plan": ("plan_traj",),
     },
     "vad_mini": {
-        "img": (*DET, *VAD_MAP, *MOTION, "plan_traj"),
+        "img": (*DET, *VAD_MAP, *MOTION, *RULES, "plan_traj"),
         "det": (*MOTION, "plan_traj"),
         "map": (*MOTION, "plan_traj"),
         "motion": ("plan_traj",),

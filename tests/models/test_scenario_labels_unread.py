@@ -1,5 +1,7 @@
-"""No model reads the scenario labels: ``ability``, ``stop_line`` and ``stop_rule`` are for the
-metrics only, so a model's outputs and losses are the same whatever they say."""
+"""No model reads the scenario labels: ``ability`` is for the metrics only, and ``stop_line``
+and ``stop_rule`` are targets of the traffic-rule head, never inputs. So a model's outputs are
+the same whatever the labels say, its losses the same whatever ``ability`` says, and the stop
+labels move only the plan loss, which holds the rule head's."""
 
 from __future__ import annotations
 
@@ -10,6 +12,12 @@ from datamodules.spec import ABILITIES, STOP_RULE_RED_LIGHT
 from ma2t_pl.models.registry import build_model
 from tests.fake_batch import make_batch
 from tests.models.model_checks import COARSE_GRID
+
+
+def _outputs_equal(a, b) -> None:
+    for key, value in a.outputs.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, b.outputs[key]), key
 
 
 @pytest.mark.parametrize("name", ["uniad_mini", "vad_mini"])
@@ -23,18 +31,18 @@ def test_outputs_do_not_change_when_the_labels_do(name: str, ego_status: str) ->
     batch = make_batch(batch_size=2, grid=COARSE_GRID, seed=3)
     labelled = dict(batch)
     labelled["ability"] = torch.tensor([0, len(ABILITIES) - 1])
-    labelled["stop_line"] = torch.tensor([[[-3.0, 12.0], [3.0, 12.0]], [[0.0, 5.0], [4.0, 5.0]]])
-    labelled["stop_rule"] = torch.tensor([STOP_RULE_RED_LIGHT, 0])
     relabelled = dict(labelled)
     relabelled["ability"] = torch.tensor([-1, 2])
-    relabelled["stop_line"] = torch.zeros(2, 2, 2)
-    relabelled["stop_rule"] = torch.tensor([0, 2])
+    restopped = dict(relabelled)
+    restopped["stop_line"] = torch.tensor([[[-3.0, 20.0], [3.0, 20.0]], [[0.0, 5.0], [4.0, 5.0]]])
+    restopped["stop_rule"] = torch.tensor([0, STOP_RULE_RED_LIGHT])
     model.eval()
     with torch.no_grad():
-        outs = [model(b) for b in (batch, labelled, relabelled)]
+        outs = [model(b) for b in (batch, labelled, relabelled, restopped)]
     for other in outs[1:]:
-        for key, value in outs[0].outputs.items():
-            if isinstance(value, torch.Tensor):
-                assert torch.equal(value, other.outputs[key]), key
+        _outputs_equal(outs[0], other)
+    for other in outs[1:3]:  # the ability label: nothing at all
         for key, value in outs[0].losses.items():
             assert torch.equal(value, other.losses[key]), key
+    changed = {k for k, v in outs[0].losses.items() if not torch.equal(v, outs[3].losses[k])}
+    assert changed == {"plan"}  # the stop labels are the rule head's targets, in the plan loss
