@@ -21,7 +21,7 @@ training scenes, mean over seeds) on the first ``n`` training scenes for each ``
 so they exist for synthetic scenes only::
 
     python studies/planning_data_scaling.py [--sizes 30,120,480] [--val-scenes 40] [--seeds 2]
-        [--out DIR]   # default: a temporary folder, removed afterwards
+        [--planners blind,blocker] [--out DIR]   # default: a temporary folder, removed afterwards
 """
 
 from __future__ import annotations
@@ -148,17 +148,20 @@ def scaling_report(
     seeds: tuple[int, ...] = (0, 1),
     max_steps: int = BLIND_MAX_STEPS,
     on_size: Callable[[int, dict[str, float]], None] | None = None,
+    planners: tuple[str, ...] = tuple(PLANNER_INPUTS),
 ) -> dict[int, dict[str, float]]:
-    """Per training size ``n`` (the ``n`` lowest scene indices of ``train``), each planner's val
-    planning L2 avg (mean over ``seeds``) and, as ``<name>_vs_blind``, its gain over blind;
-    ``on_size(n, row)`` is called as each size is done (the largest takes the longest)."""
+    """Per training size ``n`` (the ``n`` lowest scene indices of ``train``), each of
+    ``planners``' val planning L2 avg (mean over ``seeds``) and, as ``<name>_vs_blind``, its
+    gain over blind (always fitted); ``on_size(n, row)`` is called as each size is done (the
+    largest takes the longest)."""
+    inputs = {k: PLANNER_INPUTS[k] for k in PLANNER_INPUTS if k == "blind" or k in planners}
     order = train["scene_index"].unique(sorted=True)
     report: dict[int, dict[str, float]] = {}
     for n in sizes:
         keep = torch.isin(train["scene_index"], order[:n])
         subset = {k: v[keep] for k, v in train.items()}
-        row = fit_planners(subset, val, PLANNER_INPUTS, seeds, max_steps)
-        for name in PLANNER_INPUTS:
+        row = fit_planners(subset, val, inputs, seeds, max_steps)
+        for name in inputs:
             if name != "blind":
                 row[f"{name}_vs_blind"] = row[name] / row["blind"] - 1
         report[n] = row
@@ -176,7 +179,14 @@ def main(argv: list[str] | None = None) -> dict[int, dict[str, float]]:
     parser.add_argument("--max-steps", type=int, default=BLIND_MAX_STEPS)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default=None, help="keep the dataroot and its cache here")
+    parser.add_argument(
+        "--planners", default=",".join(PLANNER_INPUTS), help="comma-separated; blind always"
+    )
     args = parser.parse_args(argv)
+    planners = tuple(p for p in args.planners.split(",") if p)
+    unknown = sorted(set(planners) - set(PLANNER_INPUTS))
+    if unknown:
+        parser.error(f"--planners: unknown {unknown}; known: {', '.join(PLANNER_INPUTS)}")
     try:
         sizes = sorted({int(s) for s in args.sizes.split(",")})
     except ValueError:
@@ -202,7 +212,8 @@ def main(argv: list[str] | None = None) -> dict[int, dict[str, float]]:
     def show(n: int, row: dict[str, float]) -> None:
         print(f"{n} training scenes: {json.dumps(row)}", flush=True)
 
-    report = scaling_report(train, val, sizes, tuple(range(args.seeds)), args.max_steps, show)
+    seeds = tuple(range(args.seeds))
+    report = scaling_report(train, val, sizes, seeds, args.max_steps, show, planners)
     print(json.dumps(report, indent=2))
     return report
 

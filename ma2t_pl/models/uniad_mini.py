@@ -99,6 +99,10 @@ class UniADMini(EndToEndModel):
       cumulative waypoint offsets on the constant acceleration / yaw-rate rollout of
       ``ego_status`` (:func:`~ma2t_pl.models.layers.kinematic_prior`);
       masked L2 plus UniAD's three-margin collision term.
+    * Traffic rules (``traffic_rules=True``, default; an addition to UniAD): one query reads
+      from the BEV what the next stop line demands and how far ahead it is
+      (:mod:`~ma2t_pl.models.traffic_rules`), supervised in the plan loss, and joins the BEV
+      tokens the planner attends.
 
     ``ego_status`` says where ``batch['ego_status']`` enters
     (:func:`~ma2t_pl.models.layers.checked_ego_status`):

@@ -108,6 +108,10 @@ class VADMini(EndToEndModel):
       acceleration / yaw-rate rollout of ``ego_status`` (the same prior as UniAD-mini's; VAD
       itself regresses the offsets from zero); ``plan_traj`` is the one of ``batch['command']``.
       Loss: L1 on the GT command's trajectory plus the collision term.
+    * Traffic rules (``traffic_rules=True``, default; an addition to VAD): one query reads from
+      the BEV what the next stop line demands and how far ahead it is
+      (:mod:`~ma2t_pl.models.traffic_rules`), supervised in the plan loss, and joins the map
+      queries (``map`` carries it last) that Motion and Plan attend.
 
     ``ego_status`` says where ``batch['ego_status']`` enters
     (:func:`~ma2t_pl.models.layers.checked_ego_status`): ``"planner"`` (default) as above;
@@ -135,7 +139,9 @@ class VADMini(EndToEndModel):
     injection_points = (
         InjectionPoint("img", "camera images [B, N, 3, H, W]", "det", "image", (0.0, 1.0)),
         InjectionPoint("det", "agent queries [B, Q, D] into Motion", "motion"),
-        InjectionPoint("map", "map vector queries [B, V, D] into Motion and Plan", "motion"),
+        InjectionPoint(
+            "map", "map vector queries, then the traffic-rule query, [B, V (+ 1), D]", "motion"
+        ),
         InjectionPoint("motion", "motion queries [B, Q, M, D] into Plan", "plan"),
         InjectionPoint("plan", "ego query [B, 1, D] into the planning head", "plan"),
     )

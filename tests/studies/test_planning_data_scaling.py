@@ -72,3 +72,8 @@ def test_scaling_report_fits_each_size_on_its_first_scenes():
         assert set(script.PLANNER_INPUTS) <= set(row)
         assert row["route_vs_blind"] == pytest.approx(row["route"] / row["blind"] - 1)
     assert report[3]["blind"] != report[6]["blind"]  # different training scenes
+    only = script.scaling_report(
+        train, val, sizes=[3], seeds=(0,), max_steps=100, planners=("route",)
+    )
+    assert set(only[3]) == {"blind", "route", "route_vs_blind"}
+    assert only[3]["route"] == report[3]["route"]  # each planner's fit stands alone
