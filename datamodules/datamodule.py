@@ -50,8 +50,9 @@ from datamodules.spec import (
 # their centrelines and the lane graph in the map expansion, every other file as in v2; v4: the
 # scenario world: traffic lights, stop signs, brake lamps, the synthetic expansion's labels; v5:
 # the manoeuvres: overtaking, merging and give-way scenes, their tags in the labels; v7: drivers
-# brake for a stop line late and at a constant deceleration, not from afar by the IDM).
-SYNTHETIC_FORMAT = "v7"
+# brake for a stop line late and at a constant deceleration, not from afar by the IDM; v8: a
+# stop sign waits for priority traffic that could speed up, not only for the traffic's pace).
+SYNTHETIC_FORMAT = "v8"
 
 
 def official_split(version: str) -> tuple[set[str], set[str]]:

@@ -347,7 +347,7 @@ class Simulation:
         self.v[veh] = new_v
         if self.ego_pose is not None:  # moved from outside (set_ego), not by its IDM
             self.s[0], self.v[0], self.accel[0] = held
-        self.rules.update(dt, self.s, self.v, self.front)
+        self.rules.update(dt, self.s, self.v, self.front, self.v0, IDM_MAX_ACCEL)
         walk = self.walkers
         if len(walk):
             for i in walk[~self.started[walk]]:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from datamodules.synthetic.maneuvers import time_to_cover
 from datamodules.synthetic.roads import APPROACH, LANE_WIDTH, PATH_STEP, Layout, Path
 from datamodules.synthetic.scene_types import Prop, StopLineGeometry
 
@@ -302,8 +303,17 @@ class StopRules:
                 stop[r] = not self.going[r]
         return gap, stop
 
-    def update(self, dt: float, s: np.ndarray, v: np.ndarray, front: np.ndarray) -> None:
-        """Stop-sign service: stand at the line, then wait for a gap in the crossroad."""
+    def update(
+        self,
+        dt: float,
+        s: np.ndarray,
+        v: np.ndarray,
+        front: np.ndarray,
+        v0: np.ndarray,
+        accel: float,
+    ) -> None:
+        """Stop-sign service: stand at the line, then wait for a gap in the crossroad (judged
+        with every priority vehicle at full ``accel`` up to its desired speed ``v0``)."""
         gap = self.s_line - s[self.actor] - front[self.actor]
         for r, c in enumerate(self.control):
             control = self.controls[c]
@@ -311,14 +321,18 @@ class StopRules:
                 continue
             if v[self.actor[r]] < STOPPED_SPEED and -0.5 < gap[r] < STOP_ZONE:
                 self.waited[r] += dt
-            if self.waited[r] >= STOP_SIGN_WAIT and self._crossroad_clear(control, s, v):
+            if self.waited[r] >= STOP_SIGN_WAIT and self._crossroad_clear(control, s, v, v0, accel):
                 self.served[r] = True
 
-    def _crossroad_clear(self, control: StopControl, s: np.ndarray, v: np.ndarray) -> bool:
+    def _crossroad_clear(
+        self, control: StopControl, s: np.ndarray, v: np.ndarray, v0: np.ndarray, accel: float
+    ) -> bool:
         for a in self.priority.get(control.junction, []):
             d = self.centre_s[(a, control.junction)] - s[a]
             if -control.square_radius < d < control.square_radius:  # in the square
                 return False
-            if 0.0 < d < 100.0 and d / max(v[a], 0.5) < GAP_ACCEPTANCE:
+            # a slow vehicle may speed up again: the soonest it can be there, not its pace now
+            reach = time_to_cover(d, float(v[a]), float(v0[a]), accel)
+            if 0.0 < d < 100.0 and reach < GAP_ACCEPTANCE:
                 return False
         return True

@@ -106,6 +106,28 @@ def test_a_driver_brakes_for_a_stop_line_late_and_at_a_constant_deceleration() -
     assert LINE_MARGIN - 0.1 < gap < LINE_MARGIN + LINE_HOLD
 
 
+def test_a_stop_sign_waits_for_a_slow_priority_vehicle_that_can_speed_up() -> None:
+    # scene 65 of seed 1: a crossroad car crawls (0.6 m/s, 22 m out) as the ego stands at its
+    # stop sign, then speeds up; at its crawl it looks far in time, at full acceleration not
+    setup = build_scene(1, 65)
+    sim = setup.simulation
+    car = next(i for i, a in enumerate(setup.actors) if a.instance_id.endswith("/024"))
+    dt = 1.0 / SIM_HZ
+    crossed_at = None
+    for step in range(120):
+        st = sim.state()
+        yaw = st.yaw[0]
+        rel = st.xy[car] - st.xy[0]
+        lateral = -rel[0] * np.sin(yaw) + rel[1] * np.cos(yaw)  # left of the ego's heading
+        if crossed_at is None and lateral < -3.0:
+            crossed_at = step * dt
+        if crossed_at is None and step * dt > 5.0:
+            assert sim.v[0] < 0.1, f"the ego left its stop sign at {step * dt:.1f} s, car coming"
+        sim.step(dt, st.xy[0])
+    assert crossed_at is not None  # the car went by before the ego went
+    assert not expert_collisions(build_scene(1, 65), steps=120)
+
+
 def test_signal_plan_cycles_each_group_green_yellow_red_with_an_all_red_gap() -> None:
     plan = SignalPlan((8.0, 6.0), 0.0)
     states = [(plan.state(0, t), plan.state(1, t)) for t in np.arange(0, plan.cycle, 0.1)]
