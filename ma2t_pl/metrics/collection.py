@@ -8,8 +8,10 @@ when it has one.
 The planning task also holds the scenario metrics: planning per Bench2Drive ability
 (:mod:`~ma2t_pl.metrics.abilities`, ``plan_l2_at_avg/<ability>``, ``plan_col_at_avg/<ability>``)
 and the plan's stop-line violations (:mod:`~ma2t_pl.metrics.rules`,
-``plan_rule_violation/red_light``, ``.../stop_sign``). They read the batch's ``ability``,
-``stop_line`` and ``stop_rule`` and report nothing on data without them (real nuScenes).
+``plan_rule_violation/red_light``, ``.../stop_sign``), and how well a traffic-rule head reads
+the rule ahead (:mod:`~ma2t_pl.metrics.stop_rule`, ``stop_rule_accuracy``,
+``stop_rule_recall/<rule>``). They read the batch's ``ability``, ``stop_line`` and
+``stop_rule`` and report nothing on data without them (real nuScenes).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from ma2t_pl.metrics.motion import MotionMetric
 from ma2t_pl.metrics.occupancy import OccupancyIoU
 from ma2t_pl.metrics.planning import Convention, PlanningMetric
 from ma2t_pl.metrics.rules import RuleViolationMetric
+from ma2t_pl.metrics.stop_rule import StopRuleMetric
 from ma2t_pl.metrics.tracking import TrackingAMOTA
 
 TASKS: tuple[str, ...] = ("detection", "tracking", "map", "motion", "occupancy", "planning")
@@ -66,6 +69,7 @@ def task_metrics(
     if "planning" in metrics:
         metrics["planning_abilities"] = AbilityPlanningMetric(planning_convention)
         metrics["planning_rules"] = RuleViolationMetric()
+        metrics["stop_rule_head"] = StopRuleMetric()
     # Compute groups would share states between metrics that merely look alike (detection and
     # tracking store the same rows but must not be merged silently), so they stay off.
     return MetricCollection(metrics, prefix=prefix, compute_groups=False)
