@@ -3,7 +3,9 @@
 Every moving actor follows a :class:`~datamodules.synthetic.roads.Path` by arc length. A vehicle
 looks along its own path and treats any actor whose box reaches into its corridor as an obstacle (a
 lead car, a crossing pedestrian, cross traffic in a junction), then accelerates by the Intelligent
-Driver Model towards ``min(desired speed, curve speed limit)``. Crossing conflicts between vehicles
+Driver Model towards ``min(desired speed, curve speed limit)``; a stop line that demands a stop
+is not followed like a lead but braked for late, at a constant deceleration
+(:func:`stop_line_limits`). Crossing conflicts between vehicles
 are settled by a fixed priority (rank) so two cars never wait for each other; everyone yields to
 pedestrians. The simulation is vectorised over actors and fully deterministic.
 """
