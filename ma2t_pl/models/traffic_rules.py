@@ -39,6 +39,15 @@ class TrafficRuleHead(nn.Module):
         return q, self.rule(q[:, 0]), self.distance(q[:, 0])[:, 0]
 
 
+RULE_LABEL_KEYS: tuple[str, ...] = ("stop_rule", "stop_line")
+
+
+def has_rule_labels(batch: Mapping[str, Any]) -> bool:
+    """Whether the batch carries the rule head's targets (the loader always writes them; a
+    hand-made batch may not, and then the head is not trained on it)."""
+    return all(k in batch for k in RULE_LABEL_KEYS)
+
+
 def traffic_rule_loss(
     logits: Tensor, distance: Tensor, batch: Mapping[str, Any], reach: float
 ) -> Tensor:

@@ -58,7 +58,7 @@ from ma2t_pl.models.losses import (
     wta_trajectory_loss,
 )
 from ma2t_pl.models.matching import match_detections
-from ma2t_pl.models.traffic_rules import TrafficRuleHead, traffic_rule_loss
+from ma2t_pl.models.traffic_rules import TrafficRuleHead, has_rule_labels, traffic_rule_loss
 
 UNIAD_TARGET_KEYS: tuple[str, ...] = (
     "gt_boxes",
@@ -71,8 +71,6 @@ UNIAD_TARGET_KEYS: tuple[str, ...] = (
     "occ_future",
     "ego_fut_traj",
     "ego_fut_mask",
-    "stop_line",
-    "stop_rule",
 )
 
 
@@ -325,7 +323,7 @@ class UniADMini(EndToEndModel):
         )
         plan = masked_l2_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
         plan = plan + plan_collision_loss(out["plan_traj"], batch)
-        if self.traffic_rules is not None:
+        if self.traffic_rules is not None and has_rule_labels(batch):
             plan = plan + traffic_rule_loss(
                 out["stop_rule_logits"], out["stop_line_ahead"], batch, self.traffic_rules.reach
             )

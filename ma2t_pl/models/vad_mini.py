@@ -66,7 +66,7 @@ from ma2t_pl.models.losses import (
     wta_trajectory_loss,
 )
 from ma2t_pl.models.matching import match_detections, match_polylines
-from ma2t_pl.models.traffic_rules import TrafficRuleHead, traffic_rule_loss
+from ma2t_pl.models.traffic_rules import TrafficRuleHead, has_rule_labels, traffic_rule_loss
 
 VAD_TARGET_KEYS: tuple[str, ...] = (
     "gt_boxes",
@@ -80,8 +80,6 @@ VAD_TARGET_KEYS: tuple[str, ...] = (
     "map_vector_labels",
     "ego_fut_traj",
     "ego_fut_mask",
-    "stop_line",
-    "stop_rule",
 )
 
 
@@ -294,7 +292,7 @@ class VADMini(EndToEndModel):
 
         plan = masked_l1_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
         plan = plan + plan_collision_loss(out["plan_traj"], batch)
-        if self.traffic_rules is not None:
+        if self.traffic_rules is not None and has_rule_labels(batch):
             plan = plan + traffic_rule_loss(
                 out["stop_rule_logits"], out["stop_line_ahead"], batch, self.traffic_rules.reach
             )
