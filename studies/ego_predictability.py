@@ -43,10 +43,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE, SYNTHETIC_SCENES
-from datamodules.synthetic.agents import (
+from datamodules.synthetic.agents import Simulation
+from datamodules.synthetic.driver_model import (
     IDM_MAX_ACCEL,
     IDM_MIN_GAP,
-    Simulation,
     idm_acceleration,
     idm_desired_gap,
 )

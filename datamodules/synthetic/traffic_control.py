@@ -9,9 +9,10 @@ they control, high enough that the front camera still sees them from the stop li
 junction puts stop signs on the route's axis only: the crossroad has priority.
 
 The rule (:class:`StopRules`) says which lines demand a stop now; a driver stops at such a line
-late, at a constant deceleration (``agents.stop_line_limits``). Drivers react to a light ``REACTION_TIME`` after it changes: they
-stop on red; on yellow unless they cannot stop comfortably when they see it turn (a decision
-kept until the line is passed); and stand for that long after it turns green. At a stop sign
+late, at a constant deceleration (``driver_model.stop_line_limits``). Drivers react to a light
+``REACTION_TIME`` after it changes: they stop on red; on yellow unless they cannot stop
+comfortably when they see it turn (a decision kept until the line is passed); and stand for
+that long after it turns green. At a stop sign
 the line holds until the vehicle has stood at it for ``STOP_SIGN_WAIT`` seconds and no
 priority traffic could reach the junction within ``GAP_ACCEPTANCE`` seconds, even speeding up
 at full acceleration to its desired speed.

@@ -26,7 +26,7 @@ from ma2t_pl.evaluation.lightning_module import AttackedEvaluation
 from ma2t_pl.evaluation.naming import unique_names  # noqa: F401 (ma2t_pl.closed_loop imports it from here)
 from ma2t_pl.evaluation.objectives import slice_batch
 from ma2t_pl.evaluation.perturb import batch_seed, perturb
-from ma2t_pl.evaluation.report import SamplePanel, draw_sample
+from ma2t_pl.evaluation.sample_figure import SamplePanel, draw_sample
 from ma2t_pl.evaluation.sanity import (
     REFERENCE_LABEL,
     batch_checks,

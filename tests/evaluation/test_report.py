@@ -10,13 +10,12 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from ma2t_pl.evaluation.report import (
-    SamplePanel,
-    draw_sample,
     metric_table,
     tables_markdown,
     transfer_table,
     write_report,
 )
+from ma2t_pl.evaluation.sample_figure import SamplePanel, draw_sample
 from ma2t_pl.models import UniADMini
 from tests.fake_batch import make_batch
 

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from datamodules.synthetic.agents import idm_acceleration
+from datamodules.synthetic.driver_model import idm_acceleration
 from datamodules.synthetic.world import build_scene
 from tests.studies.loading import load_study
 

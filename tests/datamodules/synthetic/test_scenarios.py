@@ -12,8 +12,9 @@ import pytest
 from datamodules.rotations import yaw_matrix
 from datamodules.scene_files import synthetic_file
 from datamodules.spec import ABILITIES, DEFAULT_IMAGE_SIZE, STOP_RULE_NAMES
-from datamodules.synthetic.agents import LINE_BRAKE, LINE_HOLD, LINE_MARGIN, Simulation
+from datamodules.synthetic.agents import Simulation
 from datamodules.synthetic.collisions import expert_collisions
+from datamodules.synthetic.driver_model import LINE_BRAKE, LINE_HOLD, LINE_MARGIN
 from datamodules.synthetic.ground import GroundTexture
 from datamodules.synthetic.recording import generate_scene
 from datamodules.synthetic.render import DEFAULT_LIGHTING, Renderer
