@@ -281,12 +281,14 @@ class Simulation:
         v_des = np.maximum(np.minimum(v_road, np.maximum(line_cap, v)), 0.05)
         v_road = np.maximum(v_road, 0.05)
         acc = np.minimum(idm_acceleration(v, v_des, gap, lead_v), line_acc)
-        by_line = (acc < idm_acceleration(v, v_road, gap, lead_v) - 1e-9) & (line_of >= 0)
+        # only the ego's cause is recorded: does its line, not the road or a lead, bind it?
+        unlined = idm_acceleration(v[:1], v_road[:1], gap[:1], lead_v[:1])[0]
+        ego_by_line = bool(line_of[0] >= 0 and acc[0] < unlined - 1e-9)
         free = idm_acceleration(v[:1], v_road[:1], np.full(1, np.inf), np.zeros(1))[0]
         self.ego_cause = ""
-        bound = np.isfinite(gap[0]) or by_line[0]
+        bound = np.isfinite(gap[0]) or ego_by_line
         if free - acc[0] > BINDING_ACCEL or (v[0] < 0.1 and bound):
-            line = int(line_of[0]) if by_line[0] else -1
+            line = int(line_of[0]) if ego_by_line else -1
             self.ego_cause = gate_tag or self._cause(st, int(blocker[0]), line)
         if not self.ego_cause:  # driving through a manoeuvre the cameras decided
             for g in self.gates:
