@@ -52,7 +52,7 @@ from datamodules.spec import (
 # the manoeuvres: overtaking, merging and give-way scenes, their tags in the labels; v7: drivers
 # brake for a stop line late and at a constant deceleration, not from afar by the IDM; v8: a
 # stop sign waits for priority traffic that could speed up, not only for the traffic's pace).
-SYNTHETIC_FORMAT = "v8"
+SYNTHETIC_FORMAT = "v9"
 
 
 def official_split(version: str) -> tuple[set[str], set[str]]:

@@ -3,7 +3,7 @@
 ``can_bus/<scene>_pose.json`` (nuScenes' CAN bus expansion) gives the ego's speed,
 accelerations and yaw rate between keyframes; ``synthetic/<scene>.json`` (written by the
 synthetic world only) gives every sample's scenario labels: its ability, the next stop line and
-what it demands. Both are read strictly: anything malformed raises :class:`DatasetFormatError`
+what it demands, the ego's lead. Both are read strictly: anything malformed raises :class:`DatasetFormatError`
 naming the file, the record and what was expected.
 """
 
@@ -54,6 +54,7 @@ def load_scenario_labels(path: Path, sample_tokens: list[str]) -> ScenarioLabels
         stop_line=np.zeros((n, 2, 2)),
         has_line=np.zeros(n, bool),
         stop_rule=np.zeros(n, np.int64),
+        lead=np.zeros((n, 4)),
     )
     for k, tok in enumerate(sample_tokens):
         if tok not in by_token:
@@ -80,7 +81,24 @@ def load_scenario_labels(path: Path, sample_tokens: list[str]) -> ScenarioLabels
                     f"{where}: stop_line must be null or two (x, y) points ({err})"
                 ) from err
             labels.stop_line[k], labels.has_line[k] = line, True
+        if "lead" in rec:  # absent in expansions written before it: unlabelled
+            labels.lead[k] = _lead_label(rec["lead"], where)
     return labels
+
+
+def _lead_label(lead: object, where: str) -> np.ndarray:
+    """``[labelled, present, gap, speed]`` of a sample's ``lead`` record (null: none)."""
+    if lead is None:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    try:
+        gap, speed = float(lead["gap"]), float(lead["speed"])  # type: ignore[index]
+    except (TypeError, KeyError, ValueError) as err:
+        raise DatasetFormatError(
+            f"{where}: lead must be null or {{instance_token, gap, speed}} with numbers ({err!r})"
+        ) from err
+    if not (np.isfinite(gap) and np.isfinite(speed)):
+        raise DatasetFormatError(f"{where}: lead gap and speed must be finite, got {gap}, {speed}")
+    return np.array([1.0, 1.0, gap, speed])
 
 
 def can_bus_file(dataroot: str | Path, scene_name: str) -> Path:

@@ -57,6 +57,10 @@ map vectors, ``Hb x Wb`` the BEV grid)::
                                                 STOP_RULE_RED_LIGHT (red, or yellow the expert
                                                 stops for), STOP_RULE_STOP_SIGN (a stop sign the
                                                 ego has not yet come to a stop at)
+    lead              float32 [B, 4]            the road user the expert follows or brakes for
+                                                now: labelled (0 without the synthetic
+                                                expansion), present, free gap along the ego's
+                                                path (m), its speed along that path (m/s)
     scene_index       int64   [B]               index of the scene in the dataset
     frame_index       int64   [B]               index of the sample within its scene
     timestamp         int64   [B]               microseconds, as nuScenes

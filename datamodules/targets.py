@@ -52,6 +52,8 @@ class ScenarioLabels:
     stop_line: np.ndarray  # [S, 2, 2] the next stop line on the ego's route (global)
     has_line: np.ndarray  # [S] bool
     stop_rule: np.ndarray  # [S] int64 STOP_RULE_*
+    # [S, 4] labelled, present, free gap (m), speed (m/s) of the ego's lead; all 0 unlabelled
+    lead: np.ndarray | None = None
 
 
 @dataclass
@@ -104,8 +106,9 @@ def boxes_in_frame(boxes: FrameBoxes, global2frame: np.ndarray) -> np.ndarray:
 
 
 def scenario_targets(scene: SceneInputs, frame: int) -> dict[str, np.ndarray]:
-    """``ability``, ``stop_line`` (current lidar frame) and ``stop_rule`` of one sample; free
-    driving with no line where the scene has no scenario labels (real nuScenes)."""
+    """``ability``, ``stop_line`` (current lidar frame), ``stop_rule`` and ``lead`` of one
+    sample; free driving with no line and an unlabelled lead where the scene has no scenario
+    labels (real nuScenes)."""
     labels = scene.scenario
     if labels is None or not labels.has_line[frame]:
         line = np.zeros((2, 2), np.float32)
@@ -117,6 +120,9 @@ def scenario_targets(scene: SceneInputs, frame: int) -> dict[str, np.ndarray]:
         "ability": np.int64(ABILITY_NONE if labels is None else labels.ability[frame]),
         "stop_line": line,
         "stop_rule": np.int64(STOP_RULE_NONE if labels is None else labels.stop_rule[frame]),
+        "lead": np.zeros(4, np.float32)
+        if labels is None or labels.lead is None
+        else labels.lead[frame].astype(np.float32),
     }
 
 

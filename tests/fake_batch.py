@@ -175,6 +175,9 @@ def make_batch(
         "stop_line": torch.tensor([[-3.0, 12.0], [3.0, 12.0]]).expand(b, 2, 2)
         * (torch.arange(b) % 2 == 0).float()[:, None, None],
         "stop_rule": (torch.arange(b) % 2 == 0).long() * STOP_RULE_RED_LIGHT,
+        # every sample labelled; a lead 15 m ahead at 5 m/s for the odd ones
+        "lead": torch.tensor([1.0, 1.0, 15.0, 5.0]).expand(b, 4)
+        * torch.tensor([1.0, 0.0, 0.0, 0.0]).where(torch.arange(b)[:, None] % 2 == 0, 1.0),
         "lidar2global": torch.eye(4).expand(b, 4, 4).clone(),
         "scene_index": torch.zeros(b, dtype=torch.long),
         "frame_index": torch.arange(b),

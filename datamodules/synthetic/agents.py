@@ -45,6 +45,7 @@ CORRIDOR_OVERLAP = 3.0  # m
 BRAKE_LIGHT_DECEL = 1.0  # m/s^2: rear lamps light above this deceleration and at a standstill
 # the ego's future is bound by an obstacle when it cuts the ego's free-road acceleration by this
 BINDING_ACCEL = 0.3  # m/s^2
+STANDING_SPEED = 0.1  # m/s: below it a vehicle stands
 WHEELBASE_SHARE = 0.6  # of a vehicle's length between its axles
 PEDESTRIAN_STEP = 1.0  # m ahead of a walker that must be free of vehicles
 PEDESTRIAN_GAP_TIME = 1.5  # s: a walker waits for a vehicle this close in time
@@ -323,12 +324,18 @@ class Simulation:
         tag is returned if it binds."""
         held = ""
         for g in self.gates:
-            if g.open:
-                continue
             g_gap = g.s_gate - self.s[0] - self.front[0]
-            if g_gap < -0.5:  # driven past it from outside (a closed loop's ego)
+            # a gap judged on the move is judged again after a stop short of clearing the
+            # stretch (a red light or a queue held the ego; the streams moved on meanwhile)
+            stopped = self.v[0] < STANDING_SPEED and self.s[0] < g.s_clear
+            if g.open:
+                if not stopped:
+                    continue
+                g.open = False
+            if g_gap < -0.5 and not stopped:  # driven past it from outside (a closed loop's ego)
                 g.open = True
                 continue
+            g_gap = max(g_gap, 0.0)  # stopped past the gate: it waits where it stands
             if not g.decides(g_gap, self.v0[0]):
                 continue  # too far to tell: the ego drives on
             if g.clear(

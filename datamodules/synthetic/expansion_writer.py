@@ -2,7 +2,8 @@
 
 ``can_bus/<scene>_pose.json``: the ego's CAN bus pose messages (the nuScenes CAN bus expansion's
 layout); ``synthetic/<scene>.json``: the scenario labels only the synthetic world knows (what
-decides each sample's next 3 s, the lights' states, the next stop line, the lit brake lamps).
+decides each sample's next 3 s, the lights' states, the next stop line, the ego's lead, the lit
+brake lamps).
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ def write_can_bus(dataroot: Path, sc: SceneLog) -> None:
 def write_synthetic_expansion(dataroot: Path, sc: SceneLog) -> None:
     """``synthetic/<scene>.json``: the scene's scenarios and, per sample, what decides its next
     3 s (ability, cause tags), the lights' states by ``traffic_light`` token, the next stop line
-    on the ego's route with what it demands, and the instances whose brake lamps are lit."""
+    on the ego's route with what it demands, the ego's lead (instance, free gap and speed along
+    the ego's path) and the instances whose brake lamps are lit."""
     lights = {stop.token: traffic_light_tokens(sc.location, stop) for stop in sc.map.stop_lines}
     samples = []
     for i, frame in enumerate(sc.frames):
@@ -63,6 +65,13 @@ def write_synthetic_expansion(dataroot: Path, sc: SceneLog) -> None:
                 if info.stop_line is None
                 else np.round(info.stop_line, 3).tolist(),
                 "stop_rule": info.stop_rule,
+                "lead": None
+                if info.lead is None
+                else {
+                    "instance_token": token("instance", sc.name, info.lead[0]),
+                    "gap": round(info.lead[1], 3),
+                    "speed": round(info.lead[2], 3),
+                },
                 "brake_lights": [
                     token("instance", sc.name, a.instance_id)
                     for a in frame.agents

@@ -32,7 +32,7 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
     name, layout, sim = setup.name, setup.layout, setup.simulation
 
     steps_per_sample = round(SIM_HZ / KEYFRAME_HZ)
-    states, ego_track, lamps, causes, lines = [], [], [], [], []
+    states, ego_track, lamps, causes, lines, leads = [], [], [], [], [], []
     horizon = PLAN_STEPS * steps_per_sample  # the causes of the next 3 s label a keyframe
     for step in range((samples_per_scene - 1) * steps_per_sample + horizon):
         st = sim.state()
@@ -40,6 +40,13 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
             states.append(st)
             lamps.append(sim.brake_lights())
             lines.append(sim.ego_line())
+            gap, lead_speed, blocker = sim.obstacles(st)  # slot 0: the ego's driver
+            b = int(blocker[0])
+            leads.append(
+                None
+                if b < 0
+                else (setup.actors[b].instance_id, float(gap[0]), float(lead_speed[0]))
+            )
         if step < samples_per_scene * steps_per_sample:
             ego_track.append(st)
         sim.step(1.0 / SIM_HZ, st.xy[0])
@@ -69,7 +76,9 @@ def generate_scene(seed: int, index: int, samples_per_scene: int = SAMPLES_PER_S
                 ego_yaw=yaw,
                 agents=agents,
                 props=props_at(setup.controls, time),
-                scenario=scenarios.sample_scenario(setup.controls, time, window, lines[t]),
+                scenario=scenarios.sample_scenario(
+                    setup.controls, time, window, lines[t], leads[t]
+                ),
             )
         )
     geometry = setup.map_geometry()

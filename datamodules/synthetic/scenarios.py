@@ -249,10 +249,14 @@ def priority_traffic(controls: list[StopControl], actors: list[Actor]) -> dict[i
 
 
 def sample_scenario(
-    controls: list[StopControl], time: float, causes: list[str], line: tuple[int, bool]
+    controls: list[StopControl],
+    time: float,
+    causes: list[str],
+    line: tuple[int, bool],
+    lead: tuple[str, float, float] | None = None,
 ) -> SampleScenario:
-    """The per-keyframe record: the causes binding the ego over the next 3 s, the light states
-    and the next stop line on the route with what it demands."""
+    """The per-keyframe record: the causes binding the ego over the next 3 s, the light states,
+    the next stop line on the route with what it demands, and the ego's lead (``SampleScenario``)."""
     tags = sorted({c for c in causes if c in CAMERA_TAGS})
     ability = next((ABILITY_OF_TAG[t] for t in ABILITY_OF_TAG if t in tags), "")
     lights = {c.token: c.state(time) for c in controls if c.kind == TRAFFIC_LIGHT}
@@ -264,4 +268,4 @@ def sample_scenario(
         if demanded:
             kind = STOP_RULE_STOP_SIGN if control.kind == STOP_SIGN else STOP_RULE_RED_LIGHT
             rule = STOP_RULE_NAMES[kind]
-    return SampleScenario(ability, tags, lights, stop_line, rule)
+    return SampleScenario(ability, tags, lights, stop_line, rule, lead)

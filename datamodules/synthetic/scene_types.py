@@ -63,6 +63,9 @@ class SampleScenario:
     light_states: dict[str, str] = field(default_factory=dict)  # traffic light token -> colour
     stop_line: np.ndarray | None = None  # [2, 2] the next stop line on the ego's route, global
     stop_rule: str = "none"  # one of spec.STOP_RULE_NAMES: what that line demands now
+    # the road user the ego's driver follows or brakes for now: (instance id, free gap in m
+    # along the ego's path, its speed along that path in m/s); None on a free road
+    lead: tuple[str, float, float] | None = None
 
 
 @dataclass

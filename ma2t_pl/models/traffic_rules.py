@@ -1,12 +1,16 @@
-"""The traffic-rule query: what the next stop line on the route demands, read from the BEV.
+"""The traffic-rule and lead queries: what the road ahead demands, read from the BEV.
 
-One learned query attends the BEV tokens and is decoded into the rule the line ahead imposes now
-(``STOP_RULE_NAMES``: none, red light, stop sign) and how far ahead the line is; the same query
-is handed to the planner. InterFuser's traffic-rule query and TransFuser's traffic-light head
-do the same job: the plan loss alone is a weak signal for a few red pixels, a supervised rule
-head says what to look for. The targets (``batch["stop_rule"]``, ``batch["stop_line"]``) are
-the synthetic expansion's labels; a dataroot without them reads as "no line", so on real
-nuScenes the head learns that there is none.
+One learned query attends the BEV tokens and is decoded into the rule the next stop line on the
+route imposes now (``STOP_RULE_NAMES``: none, red light, stop sign) and how far ahead the line
+is; a second one (``lead=True``) into the road user the ego must follow or brake for: whether
+there is one within the grid's forward reach, its free gap along the ego's path and its speed.
+Both queries are handed to the planner. InterFuser's traffic-rule query and TransFuser's
+traffic-light head do the first job, the lead vehicle of model-based planners (PDM, the IDM)
+the second: the plan loss alone is a weak signal for a few red pixels or for which of many
+boxes binds the ego, a supervised head says what to look for. The targets
+(``batch["stop_rule"]``, ``batch["stop_line"]``, ``batch["lead"]``) are the synthetic
+expansion's labels; a dataroot without them reads as "no line" and "lead unlabelled", so on
+real nuScenes the rule head learns that there is no line and the lead head is not trained.
 """
 
 from __future__ import annotations
@@ -21,22 +25,35 @@ from torch import Tensor, nn
 from datamodules.spec import STOP_RULE_NAMES, BEVGrid
 from ma2t_pl.models.layers import CrossAttention, mlp
 
+LEAD_SPEED_SCALE = 10.0  # m/s: the lead head regresses speed / this
+LEAD_MIN_GAP = -5.0  # m: a vehicle cutting in overlaps the ego's corridor (negative free gap)
+
 
 class TrafficRuleHead(nn.Module):
-    """``forward(tokens [B, L, D])`` -> the query ``[B, 1, D]``, rule logits ``[B, R]`` and the
-    line's distance ahead ``[B]`` in units of the grid's forward reach."""
+    """``forward(tokens [B, L, D])`` -> the queries ``[B, 1 + lead, D]`` and the outputs:
+    ``stop_rule_logits [B, R]``, ``stop_line_ahead [B]`` (the line's distance ahead over the
+    grid's forward reach) and, with ``lead``, ``lead_logit [B]``, ``lead_gap [B]`` (over the
+    reach) and ``lead_speed [B]`` (over ``LEAD_SPEED_SCALE``)."""
 
-    def __init__(self, dim: int, grid: BEVGrid) -> None:
+    def __init__(self, dim: int, grid: BEVGrid, lead: bool = True) -> None:
         super().__init__()
-        self.query = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+        self.query = nn.Parameter(torch.randn(1, 2 if lead else 1, dim) * 0.02)
         self.attn = CrossAttention(dim)
         self.rule = mlp(dim, dim, len(STOP_RULE_NAMES))
         self.distance = mlp(dim, dim, 1)
+        self.lead = mlp(dim, dim, 3) if lead else None
         self.reach = grid.y_max
 
-    def forward(self, tokens: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, tokens: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         q = self.attn(self.query.expand(tokens.shape[0], -1, -1), tokens)
-        return q, self.rule(q[:, 0]), self.distance(q[:, 0])[:, 0]
+        out = {
+            "stop_rule_logits": self.rule(q[:, 0]),
+            "stop_line_ahead": self.distance(q[:, 0])[:, 0],
+        }
+        if self.lead is not None:
+            logit, gap, speed = self.lead(q[:, 1]).unbind(-1)
+            out.update(lead_logit=logit, lead_gap=gap, lead_speed=speed)
+        return q, out
 
 
 RULE_LABEL_KEYS: tuple[str, ...] = ("stop_rule", "stop_line")
@@ -48,14 +65,33 @@ def has_rule_labels(batch: Mapping[str, Any]) -> bool:
     return all(k in batch for k in RULE_LABEL_KEYS)
 
 
-def traffic_rule_loss(
-    logits: Tensor, distance: Tensor, batch: Mapping[str, Any], reach: float
-) -> Tensor:
+def traffic_rule_loss(out: Mapping[str, Tensor], batch: Mapping[str, Any], reach: float) -> Tensor:
     """Cross-entropy on the rule plus L1 on the line's distance ahead (lidar +y of its
-    midpoint over ``reach``) where there is a line."""
-    ce = F.cross_entropy(logits, batch["stop_rule"].long())
+    midpoint over ``reach``) where there is a line; plus :func:`lead_loss` where the head has
+    a lead query and the batch its labels."""
+    distance = out["stop_line_ahead"]
+    ce = F.cross_entropy(out["stop_rule_logits"], batch["stop_rule"].long())
     line = batch["stop_line"].to(distance.dtype)  # [B, 2, 2], zeros when no line
     present = line.flatten(1).abs().sum(1) > 0
     ahead = line[..., 1].mean(1) / reach
     l1 = ((distance - ahead).abs() * present).sum() / present.sum().clamp(min=1)
-    return ce + l1
+    loss = ce + l1
+    if "lead_logit" in out and "lead" in batch:
+        loss = loss + lead_loss(out, batch["lead"], reach)
+    return loss
+
+
+def lead_loss(out: Mapping[str, Tensor], lead: Tensor, reach: float) -> Tensor:
+    """On the labelled samples of ``lead`` ``[B, 4]`` (labelled, present, gap m, speed m/s):
+    binary cross-entropy on a lead within ``reach`` (one farther is beyond the BEV), plus L1
+    on its gap over ``reach`` and its speed over ``LEAD_SPEED_SCALE`` where there is one."""
+    logit = out["lead_logit"]
+    lead = lead.to(logit.dtype)
+    labelled = lead[:, 0] > 0
+    seen = labelled & (lead[:, 1] > 0) & (lead[:, 2] < reach)
+    bce = F.binary_cross_entropy_with_logits(logit, seen.to(logit.dtype), reduction="none")
+    bce = (bce * labelled).sum() / labelled.sum().clamp(min=1)
+    gap = lead[:, 2].clamp(LEAD_MIN_GAP, reach) / reach
+    speed = lead[:, 3] / LEAD_SPEED_SCALE
+    l1 = (out["lead_gap"] - gap).abs() + (out["lead_speed"] - speed).abs()
+    return bce + (l1 * seen).sum() / seen.sum().clamp(min=1)

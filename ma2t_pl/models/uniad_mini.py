@@ -98,8 +98,9 @@ class UniADMini(EndToEndModel):
       ``ego_status`` (:func:`~ma2t_pl.models.layers.kinematic_prior`);
       masked L2 plus UniAD's three-margin collision term.
     * Traffic rules (``traffic_rules=True``, default; an addition to UniAD): one query reads
-      from the BEV what the next stop line demands and how far ahead it is
-      (:mod:`~ma2t_pl.models.traffic_rules`), supervised in the plan loss, and joins the BEV
+      from the BEV what the next stop line demands and how far ahead it is, and
+      (``lead_query=True``, default) a second one the road user the ego follows or brakes for
+      (:mod:`~ma2t_pl.models.traffic_rules`), supervised in the plan loss; they join the BEV
       tokens the planner attends.
 
     ``ego_status`` says where ``batch['ego_status']`` enters
@@ -152,6 +153,7 @@ class UniADMini(EndToEndModel):
         dense_offset: bool = False,
         ego_status: EgoStatus = "planner",
         traffic_rules: bool = True,
+        lead_query: bool = True,
     ) -> None:
         super().__init__()
         self.ego_status = checked_ego_status(ego_status, type(self).__name__)
@@ -202,7 +204,7 @@ class UniADMini(EndToEndModel):
         self.plan_bev_attn = nn.ModuleList(CrossAttention(dim) for _ in range(plan_layers))
         self.plan_head = mlp(dim, dim, PLAN_STEPS * 2)
         # the traffic-rule query joins the BEV tokens the planner attends
-        self.traffic_rules = TrafficRuleHead(dim, grid) if traffic_rules else None
+        self.traffic_rules = TrafficRuleHead(dim, grid, lead=lead_query) if traffic_rules else None
 
     def run(self, batch: Mapping[str, Any]) -> ModelOutput:
         img = self.inject("img", batch["img"])
@@ -266,7 +268,8 @@ class UniADMini(EndToEndModel):
         agent_ctx = self.plan_agent(ctx[:, :q]).amax(dim=2)
         scene = tokens
         if self.traffic_rules is not None:
-            rule_q, out["stop_rule_logits"], out["stop_line_ahead"] = self.traffic_rules(tokens)
+            rule_q, rule_out = self.traffic_rules(tokens)
+            out.update(rule_out)
             scene = torch.cat([tokens, rule_q], dim=1)
         for agent_attn, bev_attn in zip(self.plan_agent_attn, self.plan_bev_attn, strict=True):
             ego = bev_attn(agent_attn(ego, agent_ctx), scene)
@@ -324,9 +327,7 @@ class UniADMini(EndToEndModel):
         plan = masked_l2_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
         plan = plan + plan_collision_loss(out["plan_traj"], batch)
         if self.traffic_rules is not None and has_rule_labels(batch):
-            plan = plan + traffic_rule_loss(
-                out["stop_rule_logits"], out["stop_line_ahead"], batch, self.traffic_rules.reach
-            )
+            plan = plan + traffic_rule_loss(out, batch, self.traffic_rules.reach)
         return {
             "track": track,
             "map": dice_bce_loss(out["map_seg"], batch["map_masks"]),

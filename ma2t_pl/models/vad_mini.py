@@ -107,9 +107,10 @@ class VADMini(EndToEndModel):
       itself regresses the offsets from zero); ``plan_traj`` is the one of ``batch['command']``.
       Loss: L1 on the GT command's trajectory plus the collision term.
     * Traffic rules (``traffic_rules=True``, default; an addition to VAD): one query reads from
-      the BEV what the next stop line demands and how far ahead it is
-      (:mod:`~ma2t_pl.models.traffic_rules`), supervised in the plan loss, and joins the map
-      queries (``map`` carries it last) that Motion and Plan attend.
+      the BEV what the next stop line demands and how far ahead it is, and (``lead_query=True``,
+      default) a second one the road user the ego follows or brakes for
+      (:mod:`~ma2t_pl.models.traffic_rules`), supervised in the plan loss; they join the map
+      queries (``map`` carries them last) that Motion and Plan attend.
 
     ``ego_status`` says where ``batch['ego_status']`` enters
     (:func:`~ma2t_pl.models.layers.checked_ego_status`): ``"planner"`` (default) as above;
@@ -159,6 +160,7 @@ class VADMini(EndToEndModel):
         dense_offset: bool = False,
         ego_status: EgoStatus = "planner",
         traffic_rules: bool = True,
+        lead_query: bool = True,
     ) -> None:
         super().__init__()
         self.ego_status = checked_ego_status(ego_status, type(self).__name__)
@@ -186,7 +188,7 @@ class VADMini(EndToEndModel):
         self.map_pts = mlp(dim, dim, MAP_VECTOR_POINTS * 2)
         self.map_seg_head = DenseHead(dim, len(MAP_CLASSES), grid.shape)
         # the traffic-rule query joins the map queries (the stop line is a map element)
-        self.traffic_rules = TrafficRuleHead(dim, grid) if traffic_rules else None
+        self.traffic_rules = TrafficRuleHead(dim, grid, lead=lead_query) if traffic_rules else None
         # motion: the context is the map queries
         self.motion = MotionDecoder(dim, modes, AGENT_FUTURE_STEPS, grid, num_contexts=1)
         # plan
@@ -226,7 +228,8 @@ class VADMini(EndToEndModel):
         out["map_seg"] = self.map_seg_head(bev)
 
         if self.traffic_rules is not None:
-            rule_q, out["stop_rule_logits"], out["stop_line_ahead"] = self.traffic_rules(tokens)
+            rule_q, rule_out = self.traffic_rules(tokens)
+            out.update(rule_out)
             map_q = torch.cat([map_q, rule_q], dim=1)
         agents = self.inject("det", standardise(det_q))
         map_ctx = self.inject("map", standardise(map_q))
@@ -293,7 +296,5 @@ class VADMini(EndToEndModel):
         plan = masked_l1_loss(out["plan_traj"], batch["ego_fut_traj"], batch["ego_fut_mask"])
         plan = plan + plan_collision_loss(out["plan_traj"], batch)
         if self.traffic_rules is not None and has_rule_labels(batch):
-            plan = plan + traffic_rule_loss(
-                out["stop_rule_logits"], out["stop_line_ahead"], batch, self.traffic_rules.reach
-            )
+            plan = plan + traffic_rule_loss(out, batch, self.traffic_rules.reach)
         return {"det": det, "map": vectors + seg, "motion": motion, "plan": plan}

@@ -41,6 +41,7 @@ EXPECTED = {
     "ability": (torch.int64, (B,)),
     "stop_line": (torch.float32, (B, 2, 2)),
     "stop_rule": (torch.int64, (B,)),
+    "lead": (torch.float32, (B, 4)),
 }
 
 
@@ -66,6 +67,7 @@ def test_collated_batch_matches_the_spec_layout(dm):
     # no synthetic expansion (as in real nuScenes): free driving, no stop line
     assert (batch["ability"] == spec.ABILITY_NONE).all() and (batch["stop_rule"] == 0).all()
     assert (batch["stop_line"] == 0).all()
+    assert (batch["lead"] == 0).all()  # the lead is unlabelled: its loss term stays off
 
 
 def test_split_by_scene_and_val_keeps_scene_order(dm):

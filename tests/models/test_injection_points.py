@@ -16,7 +16,8 @@ from tests.models.model_checks import COARSE_GRID, small_model
 DET = ("det_boxes", "det_scores")
 MOTION = ("motion_trajs", "motion_scores")
 VAD_MAP = ("map_seg", "map_vectors", "map_vector_scores")
-RULES = ("stop_rule_logits", "stop_line_ahead")  # the traffic-rule head reads the BEV
+# the traffic-rule and lead queries read the BEV
+RULES = ("stop_rule_logits", "stop_line_ahead", "lead_logit", "lead_gap", "lead_speed")
 
 # point -> float outputs downstream of it (everything else must stay identical)
 DOWNSTREAM: dict[str, dict[str, tuple[str, ...]]] = {

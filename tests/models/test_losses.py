@@ -129,3 +129,24 @@ def test_has_targets_all_none_or_partial() -> None:
     assert has_targets({"c": 1}, keys, "M") is False
     with pytest.raises(KeyError, match="M: the batch has some targets but lacks b"):
         has_targets({"a": 1}, keys, "M")
+
+
+def test_the_lead_loss_is_bce_on_a_lead_in_reach_plus_l1_on_its_gap_and_speed() -> None:
+    from ma2t_pl.models.traffic_rules import LEAD_SPEED_SCALE, lead_loss
+
+    reach = 48.0
+    # labelled with a lead 12 m ahead at 5 m/s; labelled free road; a lead beyond reach
+    # (out of the BEV: an absent one to the head); unlabelled (real nuScenes): no term at all
+    lead = torch.tensor(
+        [[1.0, 1.0, 12.0, 5.0], [1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 60.0, 9.0], [0.0, 0.0, 0.0, 0.0]]
+    )
+    out = {
+        "lead_logit": torch.tensor([2.0, -1.0, 0.5, 7.0]),
+        "lead_gap": torch.tensor([0.5, 0.3, 0.9, 0.1]),
+        "lead_speed": torch.tensor([0.2, 0.0, 0.0, 3.0]),
+    }
+    bce = [math.log1p(math.exp(-2.0)), math.log1p(math.exp(-1.0)), math.log1p(math.exp(0.5))]
+    l1 = abs(0.5 - 12.0 / reach) + abs(0.2 - 5.0 / LEAD_SPEED_SCALE)
+    assert lead_loss(out, lead, reach).item() == pytest.approx(sum(bce) / 3 + l1, rel=1e-5)
+    unlabelled = lead_loss(out, torch.zeros(4, 4), reach)
+    assert unlabelled.item() == 0.0

@@ -1,7 +1,7 @@
-"""No model reads the scenario labels: ``ability`` is for the metrics only, and ``stop_line``
-and ``stop_rule`` are targets of the traffic-rule head, never inputs. So a model's outputs are
-the same whatever the labels say, its losses the same whatever ``ability`` says, and the stop
-labels move only the plan loss, which holds the rule head's."""
+"""No model reads the scenario labels: ``ability`` is for the metrics only, and ``stop_line``,
+``stop_rule`` and ``lead`` are targets of the traffic-rule and lead queries, never inputs. So a
+model's outputs are the same whatever the labels say, its losses the same whatever ``ability``
+says, and the stop and lead labels move only the plan loss, which holds those heads'."""
 
 from __future__ import annotations
 
@@ -36,13 +36,16 @@ def test_outputs_do_not_change_when_the_labels_do(name: str, ego_status: str) ->
     restopped = dict(relabelled)
     restopped["stop_line"] = torch.tensor([[[-3.0, 20.0], [3.0, 20.0]], [[0.0, 5.0], [4.0, 5.0]]])
     restopped["stop_rule"] = torch.tensor([0, STOP_RULE_RED_LIGHT])
+    releads = dict(relabelled)
+    releads["lead"] = torch.tensor([[1.0, 1.0, 30.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
     model.eval()
     with torch.no_grad():
-        outs = [model(b) for b in (batch, labelled, relabelled, restopped)]
+        outs = [model(b) for b in (batch, labelled, relabelled, restopped, releads)]
     for other in outs[1:]:
         _outputs_equal(outs[0], other)
     for other in outs[1:3]:  # the ability label: nothing at all
         for key, value in outs[0].losses.items():
             assert torch.equal(value, other.losses[key]), key
-    changed = {k for k, v in outs[0].losses.items() if not torch.equal(v, outs[3].losses[k])}
-    assert changed == {"plan"}  # the stop labels are the rule head's targets, in the plan loss
+    for moved in outs[3:]:  # the stop and lead labels are the heads' targets, in the plan loss
+        changed = {k for k, v in outs[0].losses.items() if not torch.equal(v, moved.losses[k])}
+        assert changed == {"plan"}

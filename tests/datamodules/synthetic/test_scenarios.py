@@ -129,6 +129,25 @@ def test_a_stop_sign_waits_for_a_slow_priority_vehicle_that_can_speed_up() -> No
     assert not expert_collisions(build_scene(1, 65), steps=120)
 
 
+def test_a_left_turn_judged_before_a_red_light_is_judged_again_after_it() -> None:
+    # scene 117 of seed 1: the gap in the oncoming stream is judged (open) 80 m out; then the
+    # red light holds both the ego and the oncoming car 070, which go together on green
+    setup = build_scene(1, 117)
+    sim = setup.simulation
+    car = next(i for i, a in enumerate(setup.actors) if a.instance_id.endswith("/070"))
+    gate = sim.gates[0]
+    dt = 1.0 / SIM_HZ
+    opened_early, stood, car_passed_first = False, False, False
+    for _ in range(230):
+        opened_early |= gate.open and sim.v[0] > 5.0
+        stood |= sim.v[0] < 0.1
+        if stood and not car_passed_first and sim.v[car] > 3.0:
+            car_passed_first = sim.v[0] < 0.1  # the car is on its way while the ego waits
+        sim.step(dt, sim.state().xy[0])
+    assert opened_early and stood and car_passed_first
+    assert not expert_collisions(build_scene(1, 117), steps=230)
+
+
 def test_signal_plan_cycles_each_group_green_yellow_red_with_an_all_red_gap() -> None:
     plan = SignalPlan((8.0, 6.0), 0.0)
     states = [(plan.state(0, t), plan.state(1, t)) for t in np.arange(0, plan.cycle, 0.1)]
@@ -259,6 +278,9 @@ def test_the_batch_carries_the_labels_in_the_lidar_frame(small_dataroot: Path, t
         want = ABILITIES.index(rec["ability"]) if rec["ability"] else -1
         assert int(batch["ability"][k]) == want
         assert int(batch["stop_rule"][k]) == STOP_RULE_NAMES.index(rec["stop_rule"])
+        lead = rec["lead"]
+        want_lead = [1.0, 0.0, 0.0, 0.0] if lead is None else [1.0, 1.0, lead["gap"], lead["speed"]]
+        assert batch["lead"][k].tolist() == pytest.approx(want_lead, abs=1e-5)
         if rec["stop_line"] is None:
             assert (batch["stop_line"][k] == 0).all()
             continue
@@ -284,6 +306,12 @@ def test_a_bad_label_file_is_refused_naming_the_file_and_field(small_dataroot: P
     del doc["samples"][1]["stop_rule"]
     bad.write_text(json.dumps(doc))
     with untouched(bad), pytest.raises(DatasetFormatError, match="missing field"):
+        load_scenario_labels(bad, tokens)
+    doc["samples"][1]["stop_rule"] = "none"
+    doc["samples"][1]["ability"] = ""
+    doc["samples"][2]["lead"] = {"instance_token": "x", "gap": "far", "speed": 3.0}
+    bad.write_text(json.dumps(doc))
+    with untouched(bad), pytest.raises(DatasetFormatError, match=r"bad\.json.*sample 2: lead"):
         load_scenario_labels(bad, tokens)
 
 
