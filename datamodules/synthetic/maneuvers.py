@@ -4,11 +4,13 @@ A manoeuvre is a stretch of the ego's path that enters lanes other traffic drive
 out round an obstacle into the neighbouring or the oncoming lane, leaving a parking place into
 the flow, turning left across oncoming traffic. Its :class:`Gate` stands where the stretch
 begins. Until the gate opens it is a standing obstacle to the ego's IDM, like a stop line; it
-opens, for good, once the ego is close enough to decide and every vehicle of the conflicting
+opens once the ego is close enough to decide and every vehicle of the conflicting
 streams is either past the stretch or would reach it no sooner than ``TIME_MARGIN`` after the
 ego has cleared it, on its earliest possible arrival (full acceleration up to its desired
 speed; a vehicle held by a red light from the moment the light turns green). Gap acceptance of
-this kind is how drivers pull out: committed once started, never half-way into a stream.
+this kind is how drivers pull out: committed once started, never half-way into a stream. A gap
+judged on the move is judged again whenever the ego comes to a stop before it has cleared the
+stretch (a red light or a queue held it while the streams moved on).
 """
 
 from __future__ import annotations
