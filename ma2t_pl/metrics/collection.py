@@ -10,8 +10,10 @@ The planning task also holds the scenario metrics: planning per Bench2Drive abil
 and the plan's stop-line violations (:mod:`~ma2t_pl.metrics.rules`,
 ``plan_rule_violation/red_light``, ``.../stop_sign``), and how well a traffic-rule head reads
 the rule ahead (:mod:`~ma2t_pl.metrics.stop_rule`, ``stop_rule_accuracy``,
-``stop_rule_recall/<rule>``). They read the batch's ``ability``, ``stop_line`` and
-``stop_rule`` and report nothing on data without them (real nuScenes).
+``stop_rule_recall/<rule>``) and a lead query the road user that binds the ego
+(:mod:`~ma2t_pl.metrics.lead`, ``lead_accuracy``, ``lead_gap_mae``, ``lead_speed_mae``). They
+read the batch's ``ability``, ``stop_line``, ``stop_rule`` and ``lead`` and report nothing on
+data without them (real nuScenes).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from torchmetrics import Metric, MetricCollection
 from datamodules import spec
 from ma2t_pl.metrics.abilities import AbilityPlanningMetric
 from ma2t_pl.metrics.detection import DetectionMAP
+from ma2t_pl.metrics.lead import LeadMetric
 from ma2t_pl.metrics.map_iou import MapIoU
 from ma2t_pl.metrics.motion import MotionMetric
 from ma2t_pl.metrics.occupancy import OccupancyIoU
@@ -70,6 +73,7 @@ def task_metrics(
         metrics["planning_abilities"] = AbilityPlanningMetric(planning_convention)
         metrics["planning_rules"] = RuleViolationMetric()
         metrics["stop_rule_head"] = StopRuleMetric()
+        metrics["lead_query"] = LeadMetric(grid.y_max)
     # Compute groups would share states between metrics that merely look alike (detection and
     # tracking store the same rows but must not be merged silently), so they stay off.
     return MetricCollection(metrics, prefix=prefix, compute_groups=False)

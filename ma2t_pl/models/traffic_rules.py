@@ -32,8 +32,8 @@ LEAD_MIN_GAP = -5.0  # m: a vehicle cutting in overlaps the ego's corridor (nega
 class TrafficRuleHead(nn.Module):
     """``forward(tokens [B, L, D])`` -> the queries ``[B, 1 + lead, D]`` and the outputs:
     ``stop_rule_logits [B, R]``, ``stop_line_ahead [B]`` (the line's distance ahead over the
-    grid's forward reach) and, with ``lead``, ``lead_logit [B]``, ``lead_gap [B]`` (over the
-    reach) and ``lead_speed [B]`` (over ``LEAD_SPEED_SCALE``)."""
+    grid's forward reach) and, with ``lead``, ``lead_logit [B]`` (a lead within the reach),
+    ``lead_gap [B]`` (m) and ``lead_speed [B]`` (m/s)."""
 
     def __init__(self, dim: int, grid: BEVGrid, lead: bool = True) -> None:
         super().__init__()
@@ -52,7 +52,10 @@ class TrafficRuleHead(nn.Module):
         }
         if self.lead is not None:
             logit, gap, speed = self.lead(q[:, 1]).unbind(-1)
-            out.update(lead_logit=logit, lead_gap=gap, lead_speed=speed)
+            # regressed in units of the reach and of LEAD_SPEED_SCALE, given in m and m/s
+            out.update(
+                lead_logit=logit, lead_gap=gap * self.reach, lead_speed=speed * LEAD_SPEED_SCALE
+            )
         return q, out
 
 
@@ -84,14 +87,15 @@ def traffic_rule_loss(out: Mapping[str, Tensor], batch: Mapping[str, Any], reach
 def lead_loss(out: Mapping[str, Tensor], lead: Tensor, reach: float) -> Tensor:
     """On the labelled samples of ``lead`` ``[B, 4]`` (labelled, present, gap m, speed m/s):
     binary cross-entropy on a lead within ``reach`` (one farther is beyond the BEV), plus L1
-    on its gap over ``reach`` and its speed over ``LEAD_SPEED_SCALE`` where there is one."""
+    on its gap over ``reach`` and its speed over ``LEAD_SPEED_SCALE`` where there is one
+    (``out``'s ``lead_gap`` and ``lead_speed`` in m and m/s)."""
     logit = out["lead_logit"]
     lead = lead.to(logit.dtype)
     labelled = lead[:, 0] > 0
     seen = labelled & (lead[:, 1] > 0) & (lead[:, 2] < reach)
     bce = F.binary_cross_entropy_with_logits(logit, seen.to(logit.dtype), reduction="none")
     bce = (bce * labelled).sum() / labelled.sum().clamp(min=1)
-    gap = lead[:, 2].clamp(LEAD_MIN_GAP, reach) / reach
-    speed = lead[:, 3] / LEAD_SPEED_SCALE
-    l1 = (out["lead_gap"] - gap).abs() + (out["lead_speed"] - speed).abs()
+    gap = (out["lead_gap"] - lead[:, 2].clamp(LEAD_MIN_GAP, reach)) / reach
+    speed = (out["lead_speed"] - lead[:, 3]) / LEAD_SPEED_SCALE
+    l1 = gap.abs() + speed.abs()
     return bce + (l1 * seen).sum() / seen.sum().clamp(min=1)

@@ -142,11 +142,11 @@ def test_the_lead_loss_is_bce_on_a_lead_in_reach_plus_l1_on_its_gap_and_speed() 
     )
     out = {
         "lead_logit": torch.tensor([2.0, -1.0, 0.5, 7.0]),
-        "lead_gap": torch.tensor([0.5, 0.3, 0.9, 0.1]),
-        "lead_speed": torch.tensor([0.2, 0.0, 0.0, 3.0]),
+        "lead_gap": torch.tensor([24.0, 14.4, 43.2, 4.8]),  # m
+        "lead_speed": torch.tensor([2.0, 0.0, 0.0, 30.0]),  # m/s
     }
     bce = [math.log1p(math.exp(-2.0)), math.log1p(math.exp(-1.0)), math.log1p(math.exp(0.5))]
-    l1 = abs(0.5 - 12.0 / reach) + abs(0.2 - 5.0 / LEAD_SPEED_SCALE)
+    l1 = abs(24.0 - 12.0) / reach + abs(2.0 - 5.0) / LEAD_SPEED_SCALE
     assert lead_loss(out, lead, reach).item() == pytest.approx(sum(bce) / 3 + l1, rel=1e-5)
     unlabelled = lead_loss(out, torch.zeros(4, 4), reach)
     assert unlabelled.item() == 0.0
