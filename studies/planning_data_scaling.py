@@ -132,6 +132,28 @@ def add_simulator_features(
     data["sim"] = torch.from_numpy(np.stack(rows))
 
 
+def annotation_samples(
+    out: str | None, scenes: int, val_scenes: int, seed: int, workers: int = 2
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """The training and val samples (:func:`planning_samples` with :func:`add_simulator_features`)
+    of scenes ``0..scenes-1`` of ``seed`` written without images under ``out`` (reused if
+    there; a temporary folder, removed afterwards, without ``out``)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(out or tmp)
+        dataroot = root / "nuscenes"
+        if not dataroot.exists():
+            write_annotation_dataroot(dataroot, scenes, seed, workers)
+        dm = NuScenesDataModule(
+            dataroot=str(dataroot), image_size=GREY_IMAGE_SIZE, val_scenes=val_scenes,
+            cache_dir=str(root / "cache"), num_workers=0,
+        )  # fmt: skip
+        dm.setup("fit")
+        train, val = planning_samples(dm, train=True), planning_samples(dm, train=False)
+    for data in (train, val):
+        add_simulator_features(data, seed, workers)
+    return train, val
+
+
 PLANNER_INPUTS: dict[str, Callable[[Mapping[str, Tensor]], Tensor]] = {
     # no futures kept, and the stop-line inputs are the scenario labels' (headroom script)
     **{k: v for k, v in PRIVILEGED_INPUTS.items() if k in ("blind", "lead", "agents")},
@@ -193,21 +215,8 @@ def main(argv: list[str] | None = None) -> dict[int, dict[str, float]]:
         parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
     if sizes[0] < 2 or args.val_scenes < 1 or args.seeds < 1:
         parser.error("--sizes must be >= 2 (one scene is held out), --val-scenes and --seeds >= 1")
-    with tempfile.TemporaryDirectory() as tmp:
-        root = Path(args.out or tmp)
-        dataroot = root / "nuscenes"
-        if not dataroot.exists():
-            write_annotation_dataroot(
-                dataroot, sizes[-1] + args.val_scenes, args.seed, args.workers
-            )
-        dm = NuScenesDataModule(
-            dataroot=str(dataroot), image_size=GREY_IMAGE_SIZE, val_scenes=args.val_scenes,
-            cache_dir=str(root / "cache"), num_workers=0,
-        )  # fmt: skip
-        dm.setup("fit")
-        train, val = planning_samples(dm, train=True), planning_samples(dm, train=False)
-    for data in (train, val):
-        add_simulator_features(data, args.seed, args.workers)
+    scenes = sizes[-1] + args.val_scenes
+    train, val = annotation_samples(args.out, scenes, args.val_scenes, args.seed, args.workers)
 
     def show(n: int, row: dict[str, float]) -> None:
         print(f"{n} training scenes: {json.dumps(row)}", flush=True)

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -39,15 +38,8 @@ from torch import Tensor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from planning_data_scaling import (  # noqa: E402
-    BLOCKER_FEATURES,
-    GREY_IMAGE_SIZE,
-    add_simulator_features,
-    planning_samples,
-    write_annotation_dataroot,
-)
+from planning_data_scaling import BLOCKER_FEATURES, annotation_samples  # noqa: E402
 
-from datamodules.datamodule import NuScenesDataModule  # noqa: E402
 from datamodules.spec import KEYFRAME_HZ, SAMPLES_PER_SCENE, SYNTHETIC_SCENES  # noqa: E402
 from datamodules.synthetic.traffic_control import TRAFFIC_LIGHT  # noqa: E402
 from datamodules.synthetic.world import SIM_HZ, build_scene  # noqa: E402
@@ -132,19 +124,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument("--seed", type=int, default=0, help="the synthetic data's seed")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        root = Path(args.out or tmp)
-        dataroot = root / "nuscenes"
-        if not dataroot.exists():
-            write_annotation_dataroot(dataroot, SYNTHETIC_SCENES, args.seed, args.workers)
-        dm = NuScenesDataModule(
-            dataroot=str(dataroot), image_size=GREY_IMAGE_SIZE, val_scenes=args.val_scenes,
-            cache_dir=str(root / "cache"), num_workers=0,
-        )  # fmt: skip
-        dm.setup("fit")
-        train, val = planning_samples(dm, train=True), planning_samples(dm, train=False)
-    for data in (train, val):
-        add_simulator_features(data, args.seed, args.workers)
+    train, val = annotation_samples(
+        args.out, SYNTHETIC_SCENES, args.val_scenes, args.seed, args.workers
+    )
     scenes = val["scene_index"].unique().tolist()
     with ProcessPoolExecutor(args.workers) as pool:
         tagged = pool.map(horizon_tags, [args.seed] * len(scenes), scenes)

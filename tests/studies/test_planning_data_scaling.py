@@ -77,3 +77,13 @@ def test_scaling_report_fits_each_size_on_its_first_scenes():
     )
     assert set(only[3]) == {"blind", "route", "route_vs_blind"}
     assert only[3]["route"] == report[3]["route"]  # each planner's fit stands alone
+
+
+def test_annotation_samples_split_the_scenes_and_carry_the_simulator_inputs(tmp_path):
+    train, val = script.annotation_samples(str(tmp_path), scenes=3, val_scenes=1, seed=0, workers=1)
+    assert train["scene_index"].unique().tolist() == [0, 1]
+    assert val["scene_index"].unique().tolist() == [2]
+    for data in (train, val):
+        assert data["sim"].shape == (len(data["command"]), script.SIM_FEATURES)
+    again, _ = script.annotation_samples(str(tmp_path), scenes=3, val_scenes=1, seed=0, workers=1)
+    assert torch.equal(again["ego_fut_traj"], train["ego_fut_traj"])  # the kept dataroot reused
