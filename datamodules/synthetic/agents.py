@@ -232,7 +232,7 @@ class Simulation:
     def brake_lights(self) -> np.ndarray:
         """Per actor: rear lamps lit (a moving-type vehicle braking or standing)."""
         vehicle = (self.kind == VEHICLE) & (self.path_index >= 0)
-        return vehicle & ((self.accel < -BRAKE_LIGHT_DECEL) | (self.v < 0.1))
+        return vehicle & ((self.accel < -BRAKE_LIGHT_DECEL) | (self.v < STANDING_SPEED))
 
     def ego_line(self, reach: float = 60.0) -> tuple[int, bool]:
         """The next stop line ahead of the ego within ``reach`` metres (index into
@@ -288,7 +288,7 @@ class Simulation:
         free = idm_acceleration(v[:1], v_road[:1], np.full(1, np.inf), np.zeros(1))[0]
         self.ego_cause = ""
         bound = np.isfinite(gap[0]) or ego_by_line
-        if free - acc[0] > BINDING_ACCEL or (v[0] < 0.1 and bound):
+        if free - acc[0] > BINDING_ACCEL or (v[0] < STANDING_SPEED and bound):
             line = int(line_of[0]) if ego_by_line else -1
             self.ego_cause = gate_tag or self._cause(st, int(blocker[0]), line)
         if not self.ego_cause:  # driving through a manoeuvre the cameras decided
